@@ -1,0 +1,170 @@
+"""Typed, frozen configuration of the simulator: vehicle power model, detection, reward.
+
+Every field is SI and carries its unit in its name or doc; each dataclass validates itself
+when built and raises ``ConfigError`` naming the field and the allowed values. Degrees,
+feet and kJ appear only at the edges (``units.py``).
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from . import units
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value: the message names the field and what is allowed."""
+
+
+def _check(cond: bool, name: str, value, allowed: str):
+    if not cond:
+        raise ConfigError(f"{name}={value!r} is invalid: must be {allowed}")
+
+
+def _finite_positive(obj, *names):
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+               f"{type(obj).__name__}.{n}", v, "a finite number > 0")
+
+
+def _finite(obj, *names):
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+               f"{type(obj).__name__}.{n}", v, "a finite number")
+
+
+@dataclass(frozen=True)
+class PowerConfig:
+    """Multirotor power model (shared/spec/power_model.md); defaults: DJI Phantom 4 (TM Table 1)."""
+
+    mass_kg: float = 1.41
+    n_rotors: int = 4
+    rotor_diameter_m: float = 0.24
+    front_plate_area_m2: float = 0.012   # F_x, equivalent flat plate seen by horizontal airflow
+    top_plate_area_m2: float = 0.030     # F_h, equivalent flat plate seen by vertical airflow
+    air_density_kg_m3: float = 1.225
+    gravity_m_s2: float = 9.81
+    kappa: float = 1.15                  # induced power factor (1 = ideal momentum theory)
+    profile_mu_factor: float = 4.65      # K in (1 + K mu^2)
+    solidity: float = 0.10               # sigma [assumed, power_model.md 2.5]
+    blade_cd0: float = 0.012             # [assumed]
+    tip_speed_m_s: float = 72.0          # Omega R [derived]
+    include_profile: bool = True
+    include_turn_load: bool = False      # add the centripetal force m V psi_dot to the thrust
+    drag_mode: str = "front_top"         # or "projected" (plates projected by the tilt angle)
+    electrical_efficiency: float = 1.0   # eta_e; 1 reports mechanical shaft power
+
+    def __post_init__(self):
+        _finite_positive(self, "mass_kg", "rotor_diameter_m", "air_density_kg_m3", "gravity_m_s2",
+                         "kappa", "tip_speed_m_s")
+        _finite(self, "front_plate_area_m2", "top_plate_area_m2", "profile_mu_factor", "solidity", "blade_cd0")
+        for n in ("front_plate_area_m2", "top_plate_area_m2", "profile_mu_factor", "solidity", "blade_cd0"):
+            _check(getattr(self, n) >= 0, f"PowerConfig.{n}", getattr(self, n), ">= 0")
+        _check(isinstance(self.n_rotors, int) and not isinstance(self.n_rotors, bool) and 1 <= self.n_rotors <= 16,
+               "PowerConfig.n_rotors", self.n_rotors, "an int in 1..16")
+        _check(self.drag_mode in ("front_top", "projected"), "PowerConfig.drag_mode", self.drag_mode,
+               "'front_top' or 'projected'")
+        _check(isinstance(self.electrical_efficiency, (int, float)) and 0 < self.electrical_efficiency <= 1,
+               "PowerConfig.electrical_efficiency", self.electrical_efficiency, "in (0, 1]")
+        for n in ("include_profile", "include_turn_load"):
+            _check(isinstance(getattr(self, n), bool), f"PowerConfig.{n}", getattr(self, n), "True or False")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward of SPEC 4.4 (memorandum Eq. 6, 7, Table 3).
+
+    Step: ``w_energy * dE_s/energy_unit_j + w_progress * dd_OD/distance_unit_m``.
+    Terminal: ``terminal_base + w_late * [t_c < late_threshold_s] + w_extra_energy * dE_t/energy_unit_j
+    + w_nmac * [NMAC]``.
+    """
+
+    w_energy: float = -0.002
+    w_progress: float = 0.001
+    terminal_base: float = 0.75
+    w_late: float = -0.5
+    late_threshold_s: float = 60.0
+    w_extra_energy: float = -0.001
+    w_nmac: float = 0.0
+    energy_unit_j: float = units.J_PER_KJ
+    distance_unit_m: float = 1.0
+
+    def __post_init__(self):
+        _finite(self, "w_energy", "w_progress", "terminal_base", "w_late", "w_extra_energy", "w_nmac")
+        _finite_positive(self, "late_threshold_s", "energy_unit_j", "distance_unit_m")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator configuration (SPEC 2-4). Defaults reproduce the memorandum."""
+
+    decision_dt_s: float = 1.0
+    substep_dt_s: float = 0.1
+    max_heading_rate_deg_s: float = 150.0
+    nmac_radius_m: float = units.NMAC_RADIUS_M
+    nmac_height_m: float = units.NMAC_HEIGHT_M
+    broadcast_range_m: float = 6000.0
+    lookahead_s: float = 180.0
+    resolution_margin: float = 0.0       # resolved when the direct leg clears R_nmac * (1 + margin)
+    agent_time_limit_s: float = 300.0
+    sim_time_limit_s: float = 4100.0
+    max_offset_deg: int = 45
+    offset_step_deg: int = 1
+    power: PowerConfig = field(default_factory=PowerConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self):
+        _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
+                         "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
+                         "sim_time_limit_s")
+        _check(self.substep_dt_s <= self.decision_dt_s, "SimConfig.substep_dt_s", self.substep_dt_s,
+               f"<= decision_dt_s ({self.decision_dt_s})")
+        n = self.decision_dt_s / self.substep_dt_s
+        _check(abs(n - round(n)) < 1e-6 and round(n) <= 1000, "SimConfig.substep_dt_s", self.substep_dt_s,
+               f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")
+        _check(isinstance(self.resolution_margin, (int, float)) and 0 <= self.resolution_margin <= 10,
+               "SimConfig.resolution_margin", self.resolution_margin, "in [0, 10]")
+        for n_ in ("max_offset_deg", "offset_step_deg"):
+            v = getattr(self, n_)
+            _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"SimConfig.{n_}", v, "a positive int")
+        _check(self.max_offset_deg <= 90 and self.max_offset_deg % self.offset_step_deg == 0,
+               "SimConfig.max_offset_deg", self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
+        _check(isinstance(self.power, PowerConfig), "SimConfig.power", self.power, "a PowerConfig")
+        _check(isinstance(self.reward, RewardConfig), "SimConfig.reward", self.reward, "a RewardConfig")
+
+    @property
+    def n_substeps(self) -> int:
+        return round(self.decision_dt_s / self.substep_dt_s)
+
+    @property
+    def n_actions(self) -> int:
+        return 2 * self.max_offset_deg // self.offset_step_deg + 1
+
+    def offset_deg(self, action_index):
+        """Heading offset (deg, positive = right/clockwise) of an action index."""
+        return (action_index - self.max_offset_deg // self.offset_step_deg) * self.offset_step_deg
+
+    def replace(self, **changes) -> "SimConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def to_dict(cfg) -> dict:
+    """A JSON-able dict of a (nested) config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls, data: dict):
+    """Build a config dataclass from ``to_dict`` output; unknown keys are refused by name."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for k, v in data.items():
+        sub = {"power": PowerConfig, "reward": RewardConfig}.get(k) if cls is SimConfig else None
+        kwargs[k] = from_dict(sub, v) if sub is not None else v
+    return cls(**kwargs)

@@ -1,0 +1,188 @@
+"""The per-scenario data layout: every column of every simulator buffer, declared once.
+
+The simulator keeps B scenarios in a handful of contiguous torch tensors with a leading
+batch dimension, so that one Taichi kernel launch touches them all with no copy:
+
+| buffer     | dtype   | shape          | contents                                         |
+|------------|---------|----------------|--------------------------------------------------|
+| ``state``  | float32 | (B, len(STATE))| scenario definition, dynamic state, step outputs |
+| ``flags``  | int32   | (B, len(FLAGS))| phase, termination flags, counters               |
+| ``obs``    | float32 | (B, 10)        | the Table-2 observation, scaled to [-1, 1]       |
+| ``action`` | int64   | (B,)           | action index, 0..90 (offset = index - 45 deg)    |
+
+The kernels, the NumPy twin, the README table, the TorchRL specs, the trajectory logs and the
+process-separated protocol all read their column indices, names and units from here.
+"""
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    unit: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class ObsColumn:
+    name: str
+    unit: str
+    low: float
+    high: float
+    doc: str
+
+
+class Layout:
+    """An ordered set of named columns; ``layout.idx.<name>`` is the column index.
+
+    ``idx`` is a plain namespace of ints, which Taichi kernels read as compile-time constants.
+    """
+
+    def __init__(self, columns):
+        self.columns = tuple(columns)
+        names = [c.name for c in self.columns]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate column names in layout: {names}")
+        self.names = tuple(names)
+        self.idx = SimpleNamespace(**{n: i for i, n in enumerate(names)})
+
+    def __len__(self):
+        return len(self.columns)
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"unknown column {name!r}; known columns: {', '.join(self.names)}") from None
+
+    def markdown(self) -> str:
+        lines = ["| # | name | unit | meaning |", "|---|---|---|---|"]
+        for i, c in enumerate(self.columns):
+            lines.append(f"| {i} | `{c.name}` | {c.unit} | {c.doc} |")
+        return "\n".join(lines)
+
+
+# --- scenario definition: what a scenario file carries, and the first columns of ``state`` ---
+SCENARIO = Layout([
+    Column("own_x0", "m", "ownship start, east"),
+    Column("own_y0", "m", "ownship start, north"),
+    Column("own_xd", "m", "ownship destination, east"),
+    Column("own_yd", "m", "ownship destination, north"),
+    Column("own_airspeed", "m/s", "ownship commanded airspeed"),
+    Column("own_alt", "m", "ownship altitude (held)"),
+    Column("intr_x0", "m", "intruder start, east"),
+    Column("intr_y0", "m", "intruder start, north"),
+    Column("intr_xd", "m", "intruder destination, east"),
+    Column("intr_yd", "m", "intruder destination, north"),
+    Column("intr_airspeed", "m/s", "intruder commanded airspeed"),
+    Column("intr_alt", "m", "intruder altitude (held)"),
+    Column("wind_x", "m/s", "constant wind towards east"),
+    Column("wind_y", "m/s", "constant wind towards north"),
+    Column("cp_x", "m", "original conflict point (route-frame origin), east"),
+    Column("cp_y", "m", "original conflict point (route-frame origin), north"),
+])
+
+_DYNAMIC = [
+    # derived once at reset
+    Column("route_ux", "-", "ownship original route direction, east component"),
+    Column("route_uy", "-", "ownship original route direction, north component"),
+    Column("mirror", "-", "+1 intruder from the right, -1 from the left (observation and action mirrored)"),
+    Column("own_power_w", "W", "ownship power required in straight level flight at its airspeed"),
+    Column("route_energy_j", "J", "ownship energy of the original route, origin to destination"),
+    Column("intr_arrival_time_s", "s", "time at which the intruder reaches its destination and leaves"),
+    # dynamic state
+    Column("own_x", "m", "ownship position, east"),
+    Column("own_y", "m", "ownship position, north"),
+    Column("own_hx", "-", "ownship heading unit vector, east component (heading = atan2(hx, hy))"),
+    Column("own_hy", "-", "ownship heading unit vector, north component"),
+    Column("intr_x", "m", "intruder position, east"),
+    Column("intr_y", "m", "intruder position, north"),
+    Column("intr_hx", "-", "intruder heading unit vector, east component"),
+    Column("intr_hy", "-", "intruder heading unit vector, north component"),
+    Column("time_s", "s", "simulated time since scenario start"),
+    Column("agent_time_s", "s", "time since the agent connected"),
+    Column("own_energy_j", "J", "ownship energy used since scenario start"),
+    Column("dist_to_dest_m", "m", "ownship distance to its destination"),
+    Column("offset_deg", "deg", "heading offset executed in the last step (after mirroring)"),
+    # conflict detection at the current time (SPEC 3)
+    Column("range_m", "m", "horizontal ownship-intruder distance"),
+    Column("t_cpa_s", "s", "time to closest point of approach"),
+    Column("d_cpa_m", "m", "horizontal distance at closest point of approach"),
+    Column("t_in_s", "s", "predicted entry into the NMAC volume (inf: none)"),
+    Column("t_out_s", "s", "predicted exit from the NMAC volume (-inf: none)"),
+    Column("time_to_conflict_s", "s", "max(t_in, 0) while a conflict is predicted, else the look-ahead"),
+    # episode statistics
+    Column("connect_time_s", "s", "simulated time at which the conflict was first detected"),
+    Column("connect_tc_s", "s", "time to conflict when the agent connected"),
+    Column("min_sep_connected_m", "m", "closest horizontal distance while connected"),
+    Column("min_sep_after_m", "m", "closest horizontal distance after the episode ended (fly-out)"),
+    Column("end_time_s", "s", "simulated time at which the episode ended"),
+    Column("end_tc_s", "s", "time to conflict at termination (0 on NMAC)"),
+    Column("arrival_time_s", "s", "simulated time at which the ownship reached its destination"),
+    # outputs of the last step (reward ingredients, SPEC 4.4)
+    Column("step_energy_j", "J", "ownship energy used during the last step (dE_s)"),
+    Column("step_progress_m", "m", "reduction of the ownship's distance to destination during the step (dd_OD)"),
+    Column("extra_energy_j", "J", "energy of flown path + direct leg to destination - original route energy (dE_t)"),
+    Column("reward", "-", "reward of the last step (SPEC 4.4, weights from RewardConfig)"),
+]
+STATE = Layout(list(SCENARIO.columns) + _DYNAMIC)
+
+FLAGS = Layout([
+    Column("phase", "enum", "Phase value: EMPTY, APPROACH, CONNECTED, ENDED, FLYOUT, ARRIVED, NO_CONFLICT"),
+    Column("terminated", "bool", "the episode ended in a terminal state (resolved or NMAC)"),
+    Column("truncated", "bool", "the episode hit the agent or simulation time limit"),
+    Column("resolved", "bool", "the ownship had a clear line of sight to its destination"),
+    Column("nmac", "bool", "a near mid-air collision happened while connected"),
+    Column("own_arrived", "bool", "the ownship reached its destination"),
+    Column("intr_arrived", "bool", "the intruder reached its destination and left the airspace"),
+    Column("steps", "count", "decision steps taken while connected in this episode"),
+    Column("substeps", "count", "substeps simulated since scenario start (time_s = substeps * substep_dt)"),
+    Column("last_action", "index", "action index of the last step"),
+    Column("los_after", "bool", "horizontal separation fell below the NMAC radius after the episode ended"),
+    Column("nmac_after", "bool", "an NMAC (horizontal and vertical) happened after the episode ended"),
+    Column("decisions_total", "count", "decision steps taken in this row since the simulator was built"),
+])
+
+
+class Phase:
+    """Values of ``flags[:, phase]``."""
+
+    EMPTY = 0        # no scenario loaded
+    APPROACH = 1     # flying the routes, conflict not yet detected (only inside reset)
+    CONNECTED = 2    # the agent commands the ownship heading offset
+    ENDED = 3        # episode over (terminated or truncated), frozen until fly-out or reset
+    FLYOUT = 4       # flying direct to the destination after the episode
+    ARRIVED = 5      # fly-out finished: ownship at its destination (or time limit)
+    NO_CONFLICT = 6  # the scenario reached its end without any detected conflict
+
+    NAMES = ("EMPTY", "APPROACH", "CONNECTED", "ENDED", "FLYOUT", "ARRIVED", "NO_CONFLICT")
+
+
+# --- observation, memorandum Table 2 / SPEC 4.1, route frame, mirrored for left encounters ---
+OBS = Layout([
+    ObsColumn("sim_time", "s", 0.0, 4100.0, "simulation time"),
+    ObsColumn("time_to_conflict", "s", 0.0, 180.0, "time to conflict t_c"),
+    ObsColumn("own_x", "m", -4000.0, 4000.0, "ownship position, route frame x (right of route)"),
+    ObsColumn("own_y", "m", -4000.0, 4000.0, "ownship position, route frame y (along route)"),
+    ObsColumn("conflict_x", "m", -4200.0, 4200.0, "ownship predicted position at CPA, route frame x"),
+    ObsColumn("conflict_y", "m", -4200.0, 4200.0, "ownship predicted position at CPA, route frame y"),
+    ObsColumn("rel_x", "m", -4200.0, 4200.0, "intruder - ownship position, route frame x"),
+    ObsColumn("rel_y", "m", -4200.0, 4200.0, "intruder - ownship position, route frame y"),
+    ObsColumn("rel_vx", "m/s", -40.0, 40.0, "intruder - ownship ground velocity, route frame x"),
+    ObsColumn("rel_vy", "m/s", -40.0, 40.0, "intruder - ownship ground velocity, route frame y"),
+])
+OBS_DIM = len(OBS)
+
+
+def obs_markdown() -> str:
+    lines = ["| # | name | unit | bound | meaning |", "|---|---|---|---|---|"]
+    for i, c in enumerate(OBS.columns):
+        lines.append(f"| {i} | `{c.name}` | {c.unit} | [{c.low:g}, {c.high:g}] | {c.doc} |")
+    return "\n".join(lines)
+
+
+S = STATE.idx
+F = FLAGS.idx
+O = OBS.idx

@@ -1,0 +1,80 @@
+"""Packing a ``SimConfig`` into the float32 parameter vector the kernels read.
+
+One ndarray argument per launch carries every scalar of the configuration plus the action
+table (cosine and sine of each heading offset), so that changing a setting never recompiles
+a kernel and a launch marshals as few arguments as possible.
+"""
+
+import math
+
+import numpy as np
+
+from .config import SimConfig
+from .layout import Column, Layout
+
+PARAMS = Layout([
+    Column(n, "", "") for n in (
+        "substep_dt", "n_substeps", "decision_dt", "turn_cos", "turn_sin", "turn_max_rad",
+        "nmac_radius", "nmac_height", "broadcast_range", "lookahead", "resolve_radius",
+        "agent_time_limit", "sim_time_limit", "n_actions", "center_action", "offset_step_deg",
+        # power model
+        "mass", "n_rotors", "rotor_radius", "front_plate", "top_plate", "rho", "gravity", "kappa",
+        "profile_k", "profile_coef", "tip_speed", "include_profile", "include_turn_load", "projected",
+        "eta_e",
+        # reward
+        "w_energy", "w_progress", "terminal_base", "w_late", "late_threshold", "w_extra_energy",
+        "w_nmac", "energy_unit", "distance_unit",
+    )
+])
+P = PARAMS.idx
+OFFSET_TABLE = len(PARAMS)          # cos of offset k at OFFSET_TABLE + 2k, sin at OFFSET_TABLE + 2k + 1
+MAX_ACTIONS = 181
+
+
+def power_values(pc) -> dict:
+    """The power-model entries of the parameter vector, as Python floats."""
+    r = pc.rotor_diameter_m / 2
+    return {
+        "mass": pc.mass_kg, "n_rotors": pc.n_rotors, "rotor_radius": r,
+        "front_plate": pc.front_plate_area_m2, "top_plate": pc.top_plate_area_m2,
+        "rho": pc.air_density_kg_m3, "gravity": pc.gravity_m_s2, "kappa": pc.kappa,
+        "profile_k": pc.profile_mu_factor,
+        # P_profile at mu = 0: N * sigma * Cd0 / 8 * rho * A_r * (Omega R)^3
+        "profile_coef": pc.n_rotors * pc.solidity * pc.blade_cd0 / 8 * pc.air_density_kg_m3
+        * math.pi * r * r * pc.tip_speed_m_s ** 3,
+        "tip_speed": pc.tip_speed_m_s, "include_profile": float(pc.include_profile),
+        "include_turn_load": float(pc.include_turn_load), "projected": float(pc.drag_mode == "projected"),
+        "eta_e": pc.electrical_efficiency,
+    }
+
+
+def pack(cfg: SimConfig) -> np.ndarray:
+    """float64 parameter vector (cast to float32 for the kernels)."""
+    if cfg.n_actions > MAX_ACTIONS:
+        raise ValueError(f"SimConfig gives {cfg.n_actions} actions; at most {MAX_ACTIONS} are supported")
+    turn = math.radians(cfg.max_heading_rate_deg_s) * cfg.substep_dt_s
+    rc = cfg.reward
+    values = {
+        "substep_dt": cfg.substep_dt_s, "n_substeps": cfg.n_substeps, "decision_dt": cfg.decision_dt_s,
+        "turn_cos": math.cos(turn), "turn_sin": math.sin(turn), "turn_max_rad": turn,
+        "nmac_radius": cfg.nmac_radius_m, "nmac_height": cfg.nmac_height_m,
+        "broadcast_range": cfg.broadcast_range_m, "lookahead": cfg.lookahead_s,
+        "resolve_radius": cfg.nmac_radius_m * (1 + cfg.resolution_margin),
+        "agent_time_limit": cfg.agent_time_limit_s, "sim_time_limit": cfg.sim_time_limit_s,
+        "n_actions": cfg.n_actions, "center_action": cfg.max_offset_deg // cfg.offset_step_deg,
+        "offset_step_deg": cfg.offset_step_deg,
+        **power_values(cfg.power),
+        "w_energy": rc.w_energy, "w_progress": rc.w_progress, "terminal_base": rc.terminal_base,
+        "w_late": rc.w_late, "late_threshold": rc.late_threshold_s, "w_extra_energy": rc.w_extra_energy,
+        "w_nmac": rc.w_nmac, "energy_unit": rc.energy_unit_j, "distance_unit": rc.distance_unit_m,
+    }
+    out = np.zeros(OFFSET_TABLE + 2 * MAX_ACTIONS, dtype=np.float64)
+    for name, v in values.items():
+        out[PARAMS.index(name)] = v
+    # offsets symmetric by construction: the table for -k is the exact mirror of +k
+    half = cfg.max_offset_deg // cfg.offset_step_deg
+    for k in range(cfg.n_actions):
+        off = math.radians(abs(k - half) * cfg.offset_step_deg)
+        out[OFFSET_TABLE + 2 * k] = math.cos(off)
+        out[OFFSET_TABLE + 2 * k + 1] = math.copysign(math.sin(off), k - half) if k != half else 0.0
+    return out

@@ -1,0 +1,392 @@
+"""Scenario generators and scenario-set files.
+
+A scenario is one row of ``layout.SCENARIO`` (SI, world frame: x east, y north). Generators
+are deterministic per (seed, scenario index): every random draw is a counter-based hash of
+(seed, index, draw number), so scenario j is the same whether 1 or 10,000 are generated, in
+any order, on any machine.
+
+Scenario sets are JSON files (language-neutral, exact: floats are written in their shortest
+round-trip form), versioned, carrying the generator, its parameters and the seed::
+
+    {"format": "fe3lite.scenarios", "version": 1, "generator": "paper", "params": {...},
+     "seed": 0, "first_index": 0, "count": N, "columns": [...16 names...],
+     "scenarios": {"own_x0": [...], ...}, "labels": {"relative_heading_deg": [...], ...}}
+"""
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import units
+from .layout import SCENARIO
+
+FORMAT = "fe3lite.scenarios"
+VERSION = 1
+LABELS = ("relative_heading_deg", "side", "crossing_time_offset_s")
+
+
+class ScenarioError(ValueError):
+    """A scenario set that is malformed or out of range; the message names the field."""
+
+
+# ------------------------------------------------------------------ randomness ------
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _mix64(x):
+    """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return x ^ (x >> np.uint64(31))
+
+
+def uniform(seed: int, index, draw: int) -> np.ndarray:
+    """Uniform [0, 1) float64 for each scenario index, a pure function of (seed, index, draw)."""
+    index = np.asarray(index, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        key = _mix64(np.uint64(seed) + np.uint64(0x9E3779B97F4A7C15))
+        x = _mix64(key ^ _mix64(index * np.uint64(64) + np.uint64(draw) + np.uint64(1)))
+    return (x >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+# ------------------------------------------------------------------ generator -------
+def _range(name, value, lo, hi):
+    if (not isinstance(value, (list, tuple)) or len(value) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+        raise ScenarioError(f"params.{name}={value!r} is invalid: must be a pair [low, high] of finite numbers")
+    a, b = float(value[0]), float(value[1])
+    if not (lo <= a <= b <= hi):
+        raise ScenarioError(f"params.{name}={value!r} is invalid: must satisfy {lo} <= low <= high <= {hi}")
+    return (a, b)
+
+
+@dataclass(frozen=True)
+class PaperParams:
+    """The memorandum's pairwise family (SPEC 1); the defaults reproduce it exactly.
+
+    Ranges are [low, high] pairs drawn uniformly per scenario; equal ends give a constant.
+    """
+
+    relative_heading_deg: tuple = (20.0, 160.0)
+    side: str = "right"                       # "right", "left" or "both" (each side with prob. 1/2)
+    distance_to_conflict_m: float = 4000.0    # start to original conflict point, each vehicle
+    distance_past_conflict_m: float = 4000.0  # conflict point to destination, each vehicle
+    own_speed_m_s: tuple = (20.0, 20.0)       # airspeeds
+    intruder_speed_m_s: tuple = (20.0, 20.0)
+    crossing_time_offset_s: tuple = (0.0, 0.0)   # intruder reaches the conflict point this much later
+    altitude_offset_m: tuple = (0.0, 0.0)        # intruder altitude minus ownship altitude
+    wind_speed_m_s: tuple = (0.0, 0.0)           # constant wind, direction uniform in [0, 360)
+    cruise_alt_m: float = units.CRUISE_ALT_M
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass normalisation)
+        set_("relative_heading_deg", _range("relative_heading_deg", self.relative_heading_deg, 0.0, 180.0))
+        set_("own_speed_m_s", _range("own_speed_m_s", self.own_speed_m_s, 1.0, 60.0))
+        set_("intruder_speed_m_s", _range("intruder_speed_m_s", self.intruder_speed_m_s, 1.0, 60.0))
+        set_("crossing_time_offset_s", _range("crossing_time_offset_s", self.crossing_time_offset_s, -150.0, 150.0))
+        set_("altitude_offset_m", _range("altitude_offset_m", self.altitude_offset_m, -1000.0, 1000.0))
+        set_("wind_speed_m_s", _range("wind_speed_m_s", self.wind_speed_m_s, 0.0, 30.0))
+        if self.side not in ("right", "left", "both"):
+            raise ScenarioError(f"params.side={self.side!r} is invalid: must be 'right', 'left' or 'both'")
+        for k in ("distance_to_conflict_m", "distance_past_conflict_m"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 100.0 <= v <= 50000.0):
+                raise ScenarioError(f"params.{k}={v!r} is invalid: must be in [100, 50000] m")
+        if not (isinstance(self.cruise_alt_m, (int, float)) and 0.0 <= self.cruise_alt_m <= 5000.0):
+            raise ScenarioError(f"params.cruise_alt_m={self.cruise_alt_m!r} is invalid: must be in [0, 5000] m")
+        if self.wind_speed_m_s[1] >= 0.9 * min(self.own_speed_m_s[0], self.intruder_speed_m_s[0]):
+            raise ScenarioError(f"params.wind_speed_m_s={list(self.wind_speed_m_s)} is invalid: the wind must stay "
+                                "below 0.9 x the lowest airspeed")
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PaperParams":
+        if not isinstance(d, dict):
+            raise ScenarioError(f"params must be an object, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ScenarioError(f"params has unknown field(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def _ground_speed(airspeed, course_u, wind):
+    """Ground speed along the unit course u when crabbing into the wind (arrays, last dim 2)."""
+    n = np.stack([course_u[..., 1], -course_u[..., 0]], axis=-1)
+    s = -np.sum(wind * n, axis=-1) / airspeed
+    return airspeed * np.sqrt(1.0 - s * s) + np.sum(wind * course_u, axis=-1)
+
+
+def generate_paper(count: int, seed: int = 0, params: PaperParams | None = None, first_index: int = 0):
+    """Generate scenarios first_index .. first_index+count-1 of the 'paper' family."""
+    params = params or PaperParams()
+    _check_count_seed(count, seed, first_index)
+    j = np.arange(first_index, first_index + count, dtype=np.uint64)
+
+    def draw(k, lohi):
+        lo, hi = lohi
+        return lo + (hi - lo) * uniform(seed, j, k)
+
+    dpsi = draw(0, params.relative_heading_deg)
+    side_u = uniform(seed, j, 1)
+    side = {"right": np.ones(count), "left": -np.ones(count),
+            "both": np.where(side_u < 0.5, 1.0, -1.0)}[params.side]
+    offset = draw(2, params.crossing_time_offset_s)
+    va_o = draw(3, params.own_speed_m_s)
+    va_i = draw(4, params.intruder_speed_m_s)
+    dalt = draw(5, params.altitude_offset_m)
+    wspeed = draw(6, params.wind_speed_m_s)
+    wdir = 2 * np.pi * uniform(seed, j, 7)
+    wind = np.stack([wspeed * np.sin(wdir), wspeed * np.cos(wdir)], axis=-1)
+
+    d_to, d_past = params.distance_to_conflict_m, params.distance_past_conflict_m
+    u_o = np.broadcast_to(np.array([0.0, 1.0]), (count, 2))
+    course_i = -np.radians(dpsi)          # intruder from the right: course -dpsi (mod 360)
+    u_i = np.stack([np.sin(course_i), np.cos(course_i)], axis=-1)
+    t_own = d_to / _ground_speed(va_o, u_o, wind)
+    d_intr = _ground_speed(va_i, u_i, wind) * (t_own + offset)
+    if np.any(d_intr <= 0):
+        bad = int(np.argmax(d_intr <= 0))
+        raise ScenarioError(f"params.crossing_time_offset_s={list(params.crossing_time_offset_s)} puts the intruder "
+                            f"start behind the conflict point (scenario {first_index + bad})")
+    t = np.zeros((count, len(SCENARIO)))
+    c = SCENARIO.idx
+    t[:, c.own_x0], t[:, c.own_y0] = 0.0, -d_to
+    t[:, c.own_xd], t[:, c.own_yd] = 0.0, d_past
+    t[:, c.own_airspeed], t[:, c.own_alt] = va_o, params.cruise_alt_m
+    t[:, c.intr_x0], t[:, c.intr_y0] = -u_i[:, 0] * d_intr, -u_i[:, 1] * d_intr
+    t[:, c.intr_xd], t[:, c.intr_yd] = u_i[:, 0] * d_past, u_i[:, 1] * d_past
+    t[:, c.intr_airspeed], t[:, c.intr_alt] = va_i, params.cruise_alt_m + dalt
+    t[:, c.wind_x], t[:, c.wind_y] = wind[:, 0], wind[:, 1]
+    # left encounters are exact mirror images (x -> -x) of the right one with the same draws
+    for col in (c.own_x0, c.own_xd, c.intr_x0, c.intr_xd, c.wind_x, c.cp_x):
+        t[:, col] = np.where(side < 0, -t[:, col], t[:, col])
+    t = t + 0.0   # normalise -0.0 to 0.0 so files and tensors are canonical
+    labels = {"relative_heading_deg": dpsi, "side": side, "crossing_time_offset_s": offset}
+    return ScenarioSet(t, labels, "paper", params.to_dict(), seed, first_index)
+
+
+GENERATORS = {"paper": (generate_paper, PaperParams)}
+
+
+def generate(generator: str, count: int, seed: int = 0, params: dict | None = None, first_index: int = 0):
+    """Generate a scenario set by generator name; params as a dict of the generator's fields."""
+    if generator not in GENERATORS:
+        raise ScenarioError(f"generator={generator!r} is unknown; available: {sorted(GENERATORS)}")
+    fn, cls = GENERATORS[generator]
+    return fn(count, seed, cls.from_dict(params or {}), first_index)
+
+
+def _check_count_seed(count, seed, first_index):
+    if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= 10_000_000:
+        raise ScenarioError(f"count={count!r} is invalid: must be an int in 1..10,000,000")
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2 ** 63:
+        raise ScenarioError(f"seed={seed!r} is invalid: must be an int in [0, 2**63)")
+    if not isinstance(first_index, int) or isinstance(first_index, bool) or not 0 <= first_index < 2 ** 40:
+        raise ScenarioError(f"first_index={first_index!r} is invalid: must be an int in [0, 2**40)")
+
+
+# ------------------------------------------------------------------ validation ------
+def validate_table(table: np.ndarray, where: str = "scenarios"):
+    """Refuse a scenario table (N, 16) that is not finite or physically out of range."""
+    if not isinstance(table, np.ndarray) or table.ndim != 2 or table.shape[1] != len(SCENARIO):
+        raise ScenarioError(f"{where}: expected an array of shape (N, {len(SCENARIO)}), got "
+                            f"{getattr(table, 'shape', type(table).__name__)}")
+    c = SCENARIO.idx
+    bad = ~np.isfinite(table)
+    if bad.any():
+        r, k = np.argwhere(bad)[0]
+        raise ScenarioError(f"{where}.{SCENARIO.names[k]}[{r}] = {table[r, k]}: must be finite")
+
+    def refuse(mask, col, allowed):
+        if mask.any():
+            r = int(np.argmax(mask))
+            raise ScenarioError(f"{where}.{col}[{r}] = {table[r, SCENARIO.index(col)]!r} is out of range: {allowed}")
+
+    for col in ("own_x0", "own_y0", "own_xd", "own_yd", "intr_x0", "intr_y0", "intr_xd", "intr_yd", "cp_x", "cp_y"):
+        refuse(np.abs(table[:, SCENARIO.index(col)]) > 1e5, col, "|value| <= 100,000 m")
+    for col in ("own_airspeed", "intr_airspeed"):
+        v = table[:, SCENARIO.index(col)]
+        refuse((v < 1.0) | (v > 60.0), col, "1 <= airspeed <= 60 m/s")
+    for col in ("own_alt", "intr_alt"):
+        v = table[:, SCENARIO.index(col)]
+        refuse((v < -500.0) | (v > 10000.0), col, "-500 <= altitude <= 10,000 m")
+    for v in ("own", "intr"):
+        d = np.hypot(table[:, SCENARIO.index(f"{v}_xd")] - table[:, SCENARIO.index(f"{v}_x0")],
+                     table[:, SCENARIO.index(f"{v}_yd")] - table[:, SCENARIO.index(f"{v}_y0")])
+        refuse(d < 1.0, f"{v}_xd", "destination must be at least 1 m from the start")
+    wind = np.hypot(table[:, c.wind_x], table[:, c.wind_y])
+    slow = np.minimum(table[:, c.own_airspeed], table[:, c.intr_airspeed])
+    refuse(wind >= 0.9 * slow, "wind_x", "wind speed must stay below 0.9 x the lowest airspeed")
+
+
+def _validate_labels(labels: dict, n: int, where: str):
+    for k in LABELS:
+        if k not in labels:
+            raise ScenarioError(f"{where}.labels.{k} is missing")
+        v = labels[k]
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise ScenarioError(f"{where}.labels.{k}: must be {n} finite numbers")
+    if not np.all(np.isin(labels["side"], (-1.0, 1.0))):
+        raise ScenarioError(f"{where}.labels.side: every value must be 1 (right) or -1 (left)")
+    rh = labels["relative_heading_deg"]
+    if np.any((rh < 0) | (rh > 180)):
+        raise ScenarioError(f"{where}.labels.relative_heading_deg: must be in [0, 180] deg")
+
+
+# ------------------------------------------------------------------ the set ---------
+class ScenarioSet:
+    """A table of scenarios (float64, (N, 16), columns ``layout.SCENARIO``) with provenance."""
+
+    def __init__(self, table, labels, generator, params, seed, first_index=0):
+        self.table = np.ascontiguousarray(table, dtype=np.float64)
+        validate_table(self.table)
+        self.labels = {k: np.asarray(labels[k], dtype=np.float64) for k in LABELS if k in labels}
+        _validate_labels(self.labels, len(self.table), "scenarios")
+        self.generator, self.params, self.seed, self.first_index = generator, dict(params), int(seed), int(first_index)
+
+    def __len__(self):
+        return len(self.table)
+
+    def __repr__(self):
+        return f"ScenarioSet({len(self)} x {self.generator!r}, seed={self.seed}, first_index={self.first_index})"
+
+    def column(self, name):
+        return self.table[:, SCENARIO.index(name)]
+
+    def tensor(self, device="cpu"):
+        """The table as a contiguous float32 torch tensor on device (what the simulator loads)."""
+        import torch
+
+        return torch.tensor(self.table, dtype=torch.float32, device=device)
+
+    def select(self, rows) -> "ScenarioSet":
+        rows = np.asarray(rows)
+        s = ScenarioSet(self.table[rows], {k: v[rows] for k, v in self.labels.items()}, self.generator,
+                        self.params, self.seed, self.first_index)
+        return s
+
+    def equals(self, other) -> bool:
+        """Bit-identical tables, labels and provenance."""
+        return (self.generator == other.generator and self.params == other.params and self.seed == other.seed
+                and self.first_index == other.first_index and self.table.shape == other.table.shape
+                and self.table.tobytes() == other.table.tobytes()
+                and all(self.labels[k].tobytes() == other.labels[k].tobytes() for k in LABELS))
+
+    def to_json(self) -> dict:
+        return {
+            "format": FORMAT, "version": VERSION, "generator": self.generator, "params": self.params,
+            "seed": self.seed, "first_index": self.first_index, "count": len(self),
+            "columns": list(SCENARIO.names),
+            "scenarios": {n: self.table[:, i].tolist() for i, n in enumerate(SCENARIO.names)},
+            "labels": {k: v.tolist() for k, v in self.labels.items()},
+        }
+
+    def save(self, path):
+        """Write atomically (temporary file + rename): a crash never leaves a half-written set."""
+        write_json_atomic(path, self.to_json())
+
+    @classmethod
+    def load(cls, path) -> "ScenarioSet":
+        path = os.fspath(path)
+        try:
+            with open(path, "rb") as f:
+                raw = f.read()
+        except FileNotFoundError:
+            raise ScenarioError(f"{path}: no such scenario file") from None
+        except IsADirectoryError:
+            raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
+        try:
+            doc = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ScenarioError(f"{path}: not a JSON scenario file ({e})") from None
+        except ValueError as e:
+            raise ScenarioError(f"{path}: {e}") from None
+        return cls.from_json(doc, where=path)
+
+    @classmethod
+    def from_json(cls, doc, where="scenario set") -> "ScenarioSet":
+        if not isinstance(doc, dict):
+            raise ScenarioError(f"{where}: top level must be an object, got {type(doc).__name__}")
+        if doc.get("format") != FORMAT:
+            raise ScenarioError(f"{where}: format={doc.get('format')!r}, expected {FORMAT!r}")
+        if doc.get("version") != VERSION:
+            raise ScenarioError(f"{where}: version={doc.get('version')!r} is not supported (this fe3lite reads "
+                                f"version {VERSION})")
+        for key in ("generator", "params", "seed", "count", "columns", "scenarios", "labels"):
+            if key not in doc:
+                raise ScenarioError(f"{where}: field {key!r} is missing")
+        gen = doc["generator"]
+        if gen not in GENERATORS and gen != "custom":
+            raise ScenarioError(f"{where}: generator={gen!r} is unknown; expected one of "
+                                f"{sorted(GENERATORS) + ['custom']}")
+        if gen in GENERATORS:
+            GENERATORS[gen][1].from_dict(doc["params"])
+        elif not isinstance(doc["params"], dict):
+            raise ScenarioError(f"{where}: params must be an object")
+        seed, count, first = doc["seed"], doc["count"], doc.get("first_index", 0)
+        try:
+            _check_count_seed(count, seed, first)
+        except ScenarioError as e:
+            raise ScenarioError(f"{where}: {e}") from None
+        if doc["columns"] != list(SCENARIO.names):
+            raise ScenarioError(f"{where}: columns={doc['columns']!r}, expected exactly {list(SCENARIO.names)}")
+        data, labels = doc["scenarios"], doc["labels"]
+        if not isinstance(data, dict) or not isinstance(labels, dict):
+            raise ScenarioError(f"{where}: 'scenarios' and 'labels' must be objects of columns")
+        table = np.zeros((count, len(SCENARIO)))
+        for i, name in enumerate(SCENARIO.names):
+            table[:, i] = _column(data, name, count, f"{where}: scenarios")
+        unknown = sorted(set(data) - set(SCENARIO.names))
+        if unknown:
+            raise ScenarioError(f"{where}: scenarios has unknown column(s) {unknown}")
+        labs = {k: _column(labels, k, count, f"{where}: labels") for k in LABELS}
+        try:
+            return cls(table, labs, gen, doc["params"], seed, first)
+        except ScenarioError as e:
+            raise ScenarioError(f"{where}: {e}") from None
+
+
+def _refuse_constant(name):
+    raise ValueError(f"non-finite number {name} in file: every value must be finite")
+
+
+def _column(data, name, count, where):
+    if name not in data:
+        raise ScenarioError(f"{where}.{name} is missing")
+    col = data[name]
+    if not isinstance(col, list) or len(col) != count:
+        raise ScenarioError(f"{where}.{name}: must be a list of count={count} numbers, got "
+                            f"{len(col) if isinstance(col, list) else type(col).__name__}")
+    for r, v in enumerate(col):
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ScenarioError(f"{where}.{name}[{r}] = {v!r}: must be a number")
+    return np.asarray(col, dtype=np.float64)
+
+
+def write_json_atomic(path, obj):
+    """Write JSON to path atomically (same-directory temporary file, fsync, rename)."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, allow_nan=False, separators=(",", ":"))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise

@@ -1,0 +1,177 @@
+"""The batched simulator: B pairwise scenarios as torch tensors, advanced by Taichi kernels.
+
+Usage::
+
+    import fe3lite
+    sim = fe3lite.Simulator(batch_size=64)
+    sim.reset(fe3lite.generate("paper", 64, seed=0))    # fly each to its first detection
+    while sim.connected.any():
+        sim.step(torch.full((64,), 45))                 # offset 0 deg: hold the route
+    sim.flyout()                                         # continue to the destination
+
+One ``step`` is one kernel launch that advances every connected scenario by one decision
+step (``decision_dt_s``, with ``n_substeps`` substeps inside), and leaves in the buffers the
+new observation, the reward and its ingredients, the termination flags and the detection
+state. Rows that are not connected are left untouched. Nothing is copied to or from the host.
+"""
+
+import math
+
+import numpy as np
+import torch
+
+from . import _kernels as K
+from . import runtime
+from .config import SimConfig
+from .layout import FLAGS, OBS_DIM, SCENARIO, STATE, F, Phase, S
+from .params import pack
+from .scenarios import ScenarioSet, validate_table
+
+
+def check_tensor(name, t, *, dtype, shape, device):
+    """Raise a clear error unless t is a contiguous tensor of dtype/shape on device.
+
+    ``shape`` entries may be None (any size)."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if t.dtype != dtype:
+        raise TypeError(f"{name}: dtype is {t.dtype}, expected {dtype}")
+    if t.device != device:
+        raise ValueError(f"{name}: tensor is on {t.device}, the simulator runs on {device}")
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: shape is {tuple(t.shape)}, expected {want}")
+    if not t.is_contiguous():
+        raise ValueError(f"{name}: tensor is not contiguous; call .contiguous() first")
+
+
+class Simulator:
+    """B pairwise UAS conflict scenarios (ownship + intruder each), see module docstring.
+
+    Buffers (views are safe to keep; they are updated in place):
+
+    - ``state``  float32 (B, len(layout.STATE))
+    - ``flags``  int32   (B, len(layout.FLAGS))
+    - ``obs``    float32 (B, 10)
+    """
+
+    def __init__(self, batch_size: int, config: SimConfig | None = None, *, device=None):
+        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+            raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
+        self.config = config if config is not None else SimConfig()
+        if not isinstance(self.config, SimConfig):
+            raise TypeError(f"config: expected a SimConfig, got {type(self.config).__name__}")
+        rt = runtime.current()
+        self.device = torch.device(device) if device is not None else rt.device
+        if self.device.type != rt.device.type:
+            raise ValueError(f"device={self.device} does not match the Taichi backend {rt.backend!r} "
+                             f"(tensors must live on {rt.device})")
+        if self.device.type == "cuda" and self.device.index is None:
+            self.device = rt.device
+        self.batch_size = batch_size
+        self.params = torch.tensor(pack(self.config), dtype=torch.float32, device=self.device)
+        self.state = torch.zeros(batch_size, len(STATE), dtype=torch.float32, device=self.device)
+        self.flags = torch.zeros(batch_size, len(FLAGS), dtype=torch.int32, device=self.device)
+        self.obs = torch.zeros(batch_size, OBS_DIM, dtype=torch.float32, device=self.device)
+        self._all = torch.ones(batch_size, dtype=torch.bool, device=self.device)
+        self.n_actions = self.config.n_actions
+        self._full_flyout = math.ceil(self.config.sim_time_limit_s / self.config.decision_dt_s) + 1
+
+    # ------------------------------------------------------------------ columns ---
+    def column(self, name: str) -> torch.Tensor:
+        """A (B,) view of a state column (float32) or flag column (int32), by layout name."""
+        if name in STATE.names:
+            return self.state[:, STATE.index(name)]
+        if name in FLAGS.names:
+            return self.flags[:, FLAGS.index(name)]
+        raise KeyError(f"unknown column {name!r}; state: {', '.join(STATE.names)}; flags: {', '.join(FLAGS.names)}")
+
+    @property
+    def phase(self):
+        return self.flags[:, F.phase]
+
+    @property
+    def connected(self):
+        return self.flags[:, F.phase] == Phase.CONNECTED
+
+    @property
+    def terminated(self):
+        return self.flags[:, F.terminated] != 0
+
+    @property
+    def truncated(self):
+        return self.flags[:, F.truncated] != 0
+
+    @property
+    def reward(self):
+        return self.state[:, S.reward]
+
+    # ------------------------------------------------------------------ actions ---
+    def _mask(self, mask):
+        if mask is None:
+            return self._all
+        check_tensor("mask", mask, dtype=torch.bool, shape=(self.batch_size,), device=self.device)
+        return mask
+
+    def scenario_tensor(self, scenarios) -> torch.Tensor:
+        """A (B, 16) float32 tensor on the simulator's device from a ScenarioSet, array or tensor."""
+        if isinstance(scenarios, ScenarioSet):
+            scenarios = scenarios.tensor(self.device)
+        elif isinstance(scenarios, np.ndarray):
+            validate_table(np.asarray(scenarios, dtype=np.float64))
+            scenarios = torch.tensor(scenarios, dtype=torch.float32, device=self.device)
+        return scenarios
+
+    def reset(self, scenarios, mask=None, *, check: bool = True):
+        """Load scenarios into the rows where mask is True (all rows if None) and fly each to the
+        first detection of its conflict, where the agent connects (phase CONNECTED). A scenario
+        whose conflict is never detected ends in phase NO_CONFLICT and is not connected.
+
+        scenarios: ScenarioSet / array / float32 tensor of shape (B, 16); row i feeds sim row i.
+        check: validate the tensor (values finite and in range; costs a host round-trip).
+        """
+        src = self.scenario_tensor(scenarios)
+        check_tensor("scenarios", src, dtype=torch.float32, shape=(self.batch_size, len(SCENARIO)),
+                     device=self.device)
+        mask = self._mask(mask)
+        if check:
+            validate_table(src[mask].detach().cpu().double().numpy())
+        K.reset_kernel(self.params, self.state, self.flags, self.obs, mask, src)
+        return self.obs
+
+    def step(self, action: torch.Tensor, *, check: bool = True):
+        """Advance every connected row by one decision step with heading-offset action indices.
+
+        action: int64 tensor (B,), values in 0..n_actions-1 (offset = index - 45 deg by default).
+        check: verify the index range first (one host round-trip; training loops whose actions
+        come from an argmax over n_actions may pass False).
+        """
+        check_tensor("action", action, dtype=torch.int64, shape=(self.batch_size,), device=self.device)
+        if check:
+            bad = (action < 0) | (action >= self.n_actions)
+            if bool(bad.any()):
+                i = int(bad.nonzero()[0, 0])
+                raise ValueError(f"action[{i}] = {int(action[i])} is out of range: must be an index in "
+                                 f"0..{self.n_actions - 1} (heading offset index - {self.n_actions // 2} deg)")
+        K.step_kernel(self.params, self.state, self.flags, self.obs, action)
+        return self.obs
+
+    def flyout(self, mask=None, max_steps: int | None = None):
+        """Fly ended rows (phase ENDED/FLYOUT) direct to the ownship's destination for up to
+        max_steps decision steps (to arrival if None), tracking whole-flight energy and the
+        separation after the episode (``min_sep_after_m``, ``los_after``, ``nmac_after``)."""
+        if max_steps is None:
+            max_steps = self._full_flyout
+        if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+            raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int >= 1")
+        K.flyout_kernel(self.params, self.state, self.flags, self.obs, self._mask(mask), max_steps)
+
+    # ------------------------------------------------------------------ helpers ---
+    def snapshot(self) -> dict:
+        """Host copies of the buffers (for logs and tests; never used inside the step loop)."""
+        return {"state": self.state.cpu().clone(), "flags": self.flags.cpu().clone(), "obs": self.obs.cpu().clone()}
+
+    def load_snapshot(self, snap: dict):
+        self.state.copy_(snap["state"])
+        self.flags.copy_(snap["flags"])
+        self.obs.copy_(snap["obs"])
