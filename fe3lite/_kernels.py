@@ -180,7 +180,8 @@ def _direct_command(p, h, dest, w, airspeed):
 def _fly_vehicle(p, h, cmd, dest, direct, airspeed, w, dt, cos_max, sin_max, turn_angle):
     """One substep of one vehicle: turn towards cmd within the rate limit, move; when flying
     direct, detect arrival (destination within this substep's travel, or already passed).
-    Returns (p, h, turned angle (only if turn_angle), fraction of the substep flown, arrived)."""
+    Returns (p, h, turned angle (only if turn_angle), distance flown, fraction of the substep
+    flown, arrived)."""
     h, dot, cross, limited = rotate_toward(h, cmd, cos_max, sin_max)
     turned = 0.0
     if turn_angle:                          # only the turn-load power model needs the angle
@@ -197,7 +198,7 @@ def _fly_vehicle(p, h, cmd, dest, direct, airspeed, w, dt, cos_max, sin_max, tur
         arrived = 1
     else:
         p = p + step
-    return p, h, turned, frac, arrived
+    return p, h, turned, ti.sqrt(step.dot(step)) * frac, frac, arrived
 
 
 @ti.func
@@ -228,21 +229,23 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     if own_direct:
         cmd_own = _direct_command(po, ho, dest_o, w, va_o)
     energy = 0.0
+    path = 0.0
     nmac = 0
     min_r2 = INF
     for _ in range(n_sub):
         if own_arr == 0:
-            po, ho, turned, frac, arr = _fly_vehicle(po, ho, cmd_own, dest_o, own_direct, va_o, w, dt, cmax, smax,
+            po, ho, turned, flown, frac, arr = _fly_vehicle(po, ho, cmd_own, dest_o, own_direct, va_o, w, dt, cmax, smax,
                                                        turn_load)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
             energy += pw * dt * frac
+            path += flown
             if arr != 0:
                 own_arr = 1
                 state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
         if intr_arr == 0:
-            pi, hi, _t, _f, arr_i = _fly_vehicle(pi, hi, hi, dest_i, True, va_i, w, dt, cmax, smax, False)
+            pi, hi, _t, _d, _f, arr_i = _fly_vehicle(pi, hi, hi, dest_i, True, va_i, w, dt, cmax, smax, False)
             intr_arr = arr_i
         n += 1
         if intr_arr == 0:
@@ -268,6 +271,7 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     flags[i, F.substeps] = n
     state[i, S.time_s] = ti.cast(n, ti.f32) * dt
     state[i, S.own_energy_j] += energy
+    state[i, S.own_path_m] += path
     state[i, S.dist_to_dest_m] = (dest_o - po).norm()
     return energy, nmac, min_r2
 
@@ -378,10 +382,10 @@ def reset_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
         if mask[i]:
             for k in ti.static(range(S.cp_y + 1)):
                 state[i, k] = src[i, k]
-            for k in ti.static(range(S.cp_y + 1, len(STATE))):
+            for k in range(S.cp_y + 1, len(STATE)):
                 state[i, k] = 0.0
-            for k in ti.static(range(len(FLAGS))):
-                if ti.static(k != F.decisions_total):
+            for k in range(len(FLAGS)):
+                if k != F.decisions_total:
                     flags[i, k] = 0
             po = vec2(src[i, S.own_x0], src[i, S.own_y0])
             pi = vec2(src[i, S.intr_x0], src[i, S.intr_y0])

@@ -105,6 +105,7 @@ _DYNAMIC = [
     Column("agent_time_s", "s", "time since the agent connected"),
     Column("own_energy_j", "J", "ownship energy used since scenario start"),
     Column("dist_to_dest_m", "m", "ownship distance to its destination"),
+    Column("own_path_m", "m", "ownship ground track length flown since scenario start"),
     Column("offset_deg", "deg", "heading offset executed in the last step (after mirroring)"),
     # conflict detection at the current time (SPEC 3)
     Column("range_m", "m", "horizontal ownship-intruder distance"),
