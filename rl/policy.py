@@ -1,0 +1,108 @@
+"""The Q-network, greedy policies over the simulator, and the checkpoint format.
+
+Checkpoint (``torch.save`` dict, written atomically by ``save_checkpoint``)::
+
+    {"format": "fe3lite.ddqn", "version": 1,
+     "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu"},
+     "qnet": <state_dict>, "target": <state_dict>, "optimizer": <state_dict>,
+     "run_config": <dict>, "sim_config": <dict>, "progress": <dict>, "rng": <dict>}
+
+Only "format", "version", "net" and "qnet" are needed to act; the rest is for resuming.
+"""
+
+import os
+import tempfile
+
+import torch
+from torch import nn
+
+CHECKPOINT_FORMAT = "fe3lite.ddqn"
+CHECKPOINT_VERSION = 1
+ACTIVATIONS = {"leaky_relu": nn.LeakyReLU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message says why."""
+
+
+def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), activation: str = "leaky_relu"):
+    """MLP obs_dim -> hidden... -> n_actions (memorandum 3: 10 -> 64 -> 64 -> 64 -> 91, LeakyReLU)."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation={activation!r} is invalid: must be one of {sorted(ACTIVATIONS)}")
+    layers, d = [], obs_dim
+    for h in hidden:
+        layers += [nn.Linear(d, h), ACTIVATIONS[activation]()]
+        d = h
+    layers.append(nn.Linear(d, n_actions))
+    return nn.Sequential(*layers)
+
+
+class GreedyPolicy:
+    """policy(sim) -> argmax_a Q(sim.obs, a) as int64 (B,), for ``fe3lite.rollout.run``."""
+
+    def __init__(self, qnet: nn.Module):
+        self.qnet = qnet
+
+    @torch.no_grad()
+    def __call__(self, sim):
+        return self.qnet(sim.obs).argmax(dim=-1)
+
+
+def atomic_torch_save(obj, path):
+    """torch.save to a temporary file in the same directory, fsync, rename."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def save_checkpoint(path, qnet, net_spec: dict, **extra):
+    atomic_torch_save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "net": dict(net_spec),
+                       "qnet": qnet.state_dict(), **extra}, path)
+
+
+def read_checkpoint(path, map_location="cpu") -> dict:
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not an fe3lite DDQN checkpoint (format tag missing)")
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {ck.get('version')!r} is not supported "
+                              f"(expected {CHECKPOINT_VERSION})")
+    for k in ("net", "qnet"):
+        if k not in ck:
+            raise CheckpointError(f"{path}: field {k!r} is missing")
+    return ck
+
+
+def load_qnet(path, device="cpu") -> nn.Module:
+    ck = read_checkpoint(path)
+    net = ck["net"]
+    qnet = build_qnet(net["obs_dim"], net["n_actions"], tuple(net["hidden"]), net["activation"])
+    try:
+        qnet.load_state_dict(ck["qnet"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not match the network it declares ({e})") from None
+    return qnet.to(device).eval()
+
+
+def load_policy(path, device="cpu") -> GreedyPolicy:
+    """Greedy policy of a checkpoint, ready for ``fe3lite.rollout.run``."""
+    return GreedyPolicy(load_qnet(path, device))
