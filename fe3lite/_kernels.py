@@ -14,14 +14,15 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 import taichi as ti
 
 from .layout import FLAGS, OBS, STATE, F, Phase, S
-from .params import OFFSET_TABLE, P
+from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, TIME_EPS_S, P
 from .power import DRAG_PASSES, NEWTON_ITERATIONS
 
 vec2 = ti.math.vec2
 INF = ti.math.inf
-EPS_V2 = 1e-6          # |v|^2 below this (m^2/s^2): treated as non-converging / not moving
 OBS_LO = [c.low for c in OBS.columns]
 OBS_HI = [c.high for c in OBS.columns]
+N_STATE = len(STATE)
+N_FLAGS = len(FLAGS)
 
 f32_2d = ti.types.ndarray(dtype=ti.f32, ndim=2)
 f32_1d = ti.types.ndarray(dtype=ti.f32, ndim=1)
@@ -171,7 +172,7 @@ def _direct_command(p, h, dest, w, airspeed):
     d = dest - p
     dn = d.norm()
     c = h
-    if dn > 1e-6:
+    if dn > EPS_DIST_M:
         c = wind_heading(d / dn, w, airspeed)
     return c
 
@@ -311,7 +312,7 @@ def direct_leg(state: ti.template(), i):
     dn = state[i, S.dist_to_dest_m]
     vg = vec2(0.0, 0.0)
     t = 0.0
-    if dn > 1e-6:
+    if dn > EPS_DIST_M:
         u = d / dn
         vg = va * wind_heading(u, w, va) + w
         t = dn / vg.dot(u)
@@ -382,9 +383,9 @@ def reset_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
         if mask[i]:
             for k in ti.static(range(S.cp_y + 1)):
                 state[i, k] = src[i, k]
-            for k in range(S.cp_y + 1, len(STATE)):
+            for k in range(S.cp_y + 1, N_STATE):
                 state[i, k] = 0.0
-            for k in range(len(FLAGS)):
+            for k in range(N_FLAGS):
                 if k != F.decisions_total:
                     flags[i, k] = 0
             po = vec2(src[i, S.own_x0], src[i, S.own_y0])
@@ -475,8 +476,8 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                 terminated = 1
                 resolved = 1
             truncated = 0
-            if terminated == 0 and (agent_time >= prm[P.agent_time_limit] - 1e-3
-                                    or state[i, S.time_s] >= prm[P.sim_time_limit] - 1e-3):
+            if terminated == 0 and (agent_time >= prm[P.agent_time_limit] - TIME_EPS_S
+                                    or state[i, S.time_s] >= prm[P.sim_time_limit] - TIME_EPS_S):
                 truncated = 1
             e_unit = prm[P.energy_unit]
             reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
@@ -516,7 +517,7 @@ def flyout_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
             rr = prm[P.resolve_radius]
             n = 0
             while (n < max_steps and flags[i, F.own_arrived] == 0
-                   and state[i, S.time_s] < prm[P.sim_time_limit] - 1e-3):
+                   and state[i, S.time_s] < prm[P.sim_time_limit] - TIME_EPS_S):
                 _e, nmac, min_r2 = advance(prm, state, flags, i, True, vec2(0.0, 0.0), False)
                 if min_r2 < INF:
                     state[i, S.min_sep_after_m] = ti.min(state[i, S.min_sep_after_m], ti.sqrt(min_r2))
@@ -525,7 +526,7 @@ def flyout_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                 if nmac != 0:
                     flags[i, F.nmac_after] = 1
                 n += 1
-            if flags[i, F.own_arrived] != 0 or state[i, S.time_s] >= prm[P.sim_time_limit] - 1e-3:
+            if flags[i, F.own_arrived] != 0 or state[i, S.time_s] >= prm[P.sim_time_limit] - TIME_EPS_S:
                 flags[i, F.phase] = Phase.ARRIVED
             finish_detection(prm, state, flags, obs, i)
 

@@ -27,8 +27,14 @@ PARAMS = Layout([
     )
 ])
 P = PARAMS.idx
+POWER_NAMES = PARAMS.names[P.mass:P.eta_e + 1]   # the entries of ``power_values``
 OFFSET_TABLE = len(PARAMS)          # cos of offset k at OFFSET_TABLE + 2k, sin at OFFSET_TABLE + 2k + 1
 MAX_ACTIONS = 181
+
+# numerical thresholds shared by the kernels and their NumPy twin (``reference.py``)
+EPS_V2 = 1e-6        # |v|^2 below this (m^2/s^2): treated as non-converging / not moving
+EPS_DIST_M = 1e-6    # closer than this to its destination (m), a vehicle has no direction to fly
+TIME_EPS_S = 1e-3    # slack of the time-limit tests (times are float32 multiples of the substep)
 
 
 def power_values(pc) -> dict:

@@ -22,7 +22,12 @@ def power_parts(airspeed_h, airspeed_v=0.0, yaw_rate=0.0, config: PowerConfig = 
     Accepts scalars or NumPy arrays (broadcast). Returns a dict of float64 arrays with
     ``total, induced, parasite, climb, profile, thrust, tilt, v_induced, v_hover``.
     """
-    p = power_values(config)
+    return power_parts_from_values(power_values(config), airspeed_h, airspeed_v, yaw_rate)
+
+
+def power_parts_from_values(p, airspeed_h, airspeed_v=0.0, yaw_rate=0.0) -> dict:
+    """``power_parts`` with the model's constants given as a mapping with the keys of
+    ``params.power_values`` (what the NumPy twin reads from a packed parameter vector)."""
     vh = np.abs(np.asarray(airspeed_h, dtype=np.float64))
     vz = np.asarray(airspeed_v, dtype=np.float64)
     yaw = np.asarray(yaw_rate, dtype=np.float64)
