@@ -1,0 +1,208 @@
+"""Training configuration: one frozen dataclass per run, presets, and command-line overrides.
+
+Presets:
+
+- ``paper``: exactly the memorandum / SPEC 4.5 protocol (150 right-side training scenarios,
+  50 epochs, 100 fixed validation scenarios, 100 updates of 256 per collected time step,
+  epsilon 1 -> 0.25 over 500k transitions, replay 300k, Adam 1e-5, gamma 0.99, soft update
+  zeta 0.99, MLP 3 x 64 LeakyReLU, no NMAC penalty).
+- ``quick``: the README's main job: a few minutes on 2 CPU cores.
+- ``large``: thousands of parallel scenarios (for a GPU).
+- ``tiny``: seconds; for smoke tests.
+"""
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+
+from fe3lite.config import ConfigError, RewardConfig, SimConfig, from_dict, to_dict
+
+
+def _bad(name, value, allowed):
+    raise ConfigError(f"TrainConfig.{name}={value!r} is invalid: must be {allowed}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "paper"
+    name: str = ""                       # run name; runs/<name>/ (default: preset-seed<seed>)
+    seed: int = 0                        # torch seed: network init, exploration, replay sampling
+    device: str = "cpu"                  # "cpu", "cuda" or "auto"
+    # data (SPEC 4.5): scenario sets are generated with the 'paper' generator
+    train_scenarios: int = 150
+    train_seed: int = 1
+    train_side: str = "right"            # the memorandum trains on right-side encounters only
+    val_scenarios: int = 100
+    val_seed: int = 2
+    val_side: str = "right"
+    num_envs: int = 0                    # parallel scenarios in the env; 0 = all training scenarios
+    shuffle: bool = False                # shuffle the training order each epoch
+    epochs: int = 50
+    # Double DQN (SPEC 4.5)
+    hidden: tuple = (64, 64, 64)
+    activation: str = "leaky_relu"
+    lr: float = 1e-5
+    gamma: float = 0.99
+    soft_update_zeta: float = 0.99       # theta- <- zeta theta- + (1 - zeta) theta, once per time step
+    batch_size: int = 256
+    updates_per_step: int = 100          # gradient updates per collected time step
+    replay_size: int = 300_000
+    warmup_transitions: int = 256        # no update before the replay holds this many transitions
+    eps_init: float = 1.0
+    eps_end: float = 0.25
+    eps_anneal_transitions: int = 500_000
+    learner: str = "fused"               # "fused" (fast, same maths) or "torchrl" (DQNLoss + Adam)
+    torch_threads: int = 0               # 0 = leave torch's default
+    # simulator and reward (SPEC 2-4)
+    sim: SimConfig = field(default_factory=SimConfig)
+    # outputs
+    validate_with_flyout: bool = True    # validation also flies out, measuring post-resolution separation
+    log_tracks: bool = False             # write an MCAP trajectory log of the final validation
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            _bad("preset", self.preset, f"one of {sorted(PRESETS)}")
+        ints = {"seed": 0, "train_scenarios": 1, "train_seed": 0, "val_scenarios": 1, "val_seed": 0, "num_envs": 0,
+                "epochs": 1, "batch_size": 1, "updates_per_step": 0, "replay_size": 1, "warmup_transitions": 1,
+                "eps_anneal_transitions": 1, "torch_threads": 0}
+        for k, lo in ints.items():
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                _bad(k, v, f"an int >= {lo}")
+        if self.device not in ("cpu", "cuda", "auto"):
+            _bad("device", self.device, "'cpu', 'cuda' or 'auto'")
+        for k in ("train_side", "val_side"):
+            if getattr(self, k) not in ("right", "left", "both"):
+                _bad(k, getattr(self, k), "'right', 'left' or 'both'")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            _bad("lr", self.lr, "a finite number > 0")
+        for k in ("gamma", "soft_update_zeta"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                _bad(k, v, "in [0, 1]")
+        for k in ("eps_init", "eps_end"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                _bad(k, v, "in [0, 1]")
+        if self.eps_end > self.eps_init:
+            _bad("eps_end", self.eps_end, f"<= eps_init ({self.eps_init})")
+        if self.learner not in ("fused", "torchrl"):
+            _bad("learner", self.learner, "'fused' or 'torchrl'")
+        if self.activation not in ("leaky_relu", "relu", "tanh"):
+            _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
+        hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
+        if not isinstance(hidden, tuple) or not hidden or not all(isinstance(h, int) and h > 0 for h in hidden):
+            _bad("hidden", self.hidden, "a non-empty list of positive ints")
+        object.__setattr__(self, "hidden", hidden)
+        if self.batch_size > self.replay_size:
+            _bad("batch_size", self.batch_size, f"<= replay_size ({self.replay_size})")
+        if not isinstance(self.sim, SimConfig):
+            _bad("sim", self.sim, "a SimConfig")
+        if self.num_envs > 65536 * 16:
+            _bad("num_envs", self.num_envs, "<= 1,048,576")
+
+    @property
+    def run_name(self) -> str:
+        return self.name or f"{self.preset}-seed{self.seed}"
+
+    @property
+    def envs(self) -> int:
+        return self.num_envs or self.train_scenarios
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        d["sim"] = to_dict(self.sim)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"TrainConfig: unknown field(s) {unknown}")
+        if "sim" in d and isinstance(d["sim"], dict):
+            d["sim"] = from_dict(SimConfig, d["sim"])
+        if "hidden" in d and isinstance(d["hidden"], list):
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+def _quick_sim():
+    # the default (non-paper) preset adds an NMAC penalty: SPEC 4.4 allows it where it helps
+    return SimConfig(reward=RewardConfig(w_nmac=-1.0))
+
+
+PRESETS = {
+    "paper": {},
+    "quick": dict(epochs=20, updates_per_step=8, lr=1e-3, eps_end=0.05, eps_anneal_transitions=40_000,
+                  replay_size=100_000, soft_update_zeta=0.95, sim=_quick_sim()),
+    "large": dict(train_scenarios=8192, val_scenarios=1000, epochs=30, updates_per_step=4, lr=3e-4, batch_size=1024,
+                  eps_end=0.05, eps_anneal_transitions=2_000_000, replay_size=1_000_000, soft_update_zeta=0.95,
+                  device="auto", sim=_quick_sim()),
+    "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
+                 warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
+}
+
+
+def preset(preset_name: str, **overrides) -> TrainConfig:
+    if preset_name not in PRESETS:
+        raise ConfigError(f"preset={preset_name!r} is unknown; available: {sorted(PRESETS)}")
+    return TrainConfig(**{**PRESETS[preset_name], **overrides, "preset": preset_name})
+
+
+def _parse_value(field_type, text: str):
+    """Parse a command-line override by the field's type (JSON for structured values)."""
+    if field_type is bool:
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ConfigError(f"expected true/false, got {text!r}")
+    if field_type is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"expected an int, got {text!r}") from None
+    if field_type is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"expected a number, got {text!r}") from None
+    if field_type is str:
+        return text
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        raise ConfigError(f"expected JSON, got {text!r}") from None
+
+
+def apply_overrides(cfg: TrainConfig, pairs) -> TrainConfig:
+    """Apply ``key=value`` overrides; nested simulator fields as ``sim.reward.w_nmac=-1``."""
+    d = cfg.to_dict()
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError(f"override {pair!r} is invalid: must be key=value")
+        key, text = pair.split("=", 1)
+        parts = key.split(".")
+        target, cls = d, TrainConfig
+        for p in parts[:-1]:
+            sub = {"sim": SimConfig}.get(p) if cls is TrainConfig else None
+            if sub is None and cls is SimConfig:
+                from fe3lite.config import PowerConfig
+                sub = {"power": PowerConfig, "reward": RewardConfig}.get(p)
+            if sub is None or p not in target:
+                raise ConfigError(f"override {key!r}: {p!r} is not a nested config of {cls.__name__}")
+            target, cls = target[p], sub
+        name = parts[-1]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        if name not in fields:
+            raise ConfigError(f"override {key!r}: {cls.__name__} has no field {name!r}; fields: {sorted(fields)}")
+        default = getattr(cls(), name) if cls is not TrainConfig else getattr(TrainConfig(), name)
+        try:
+            target[name] = _parse_value(type(default), text)
+        except ConfigError as e:
+            raise ConfigError(f"override {key!r}: {e}") from None
+    return TrainConfig.from_dict(d)

@@ -1,0 +1,188 @@
+"""TorchRL environment over the batched fe3lite simulator.
+
+``Fe3liteEnv`` is an ``EnvBase`` with ``batch_size=[B]``: row i of the env is row i of the
+simulator (in-process ``fe3lite.Simulator`` or the process-separated ``RemoteSim``; anything
+with the same interface). One ``step`` is one kernel launch for all rows.
+
+| key | shape | meaning |
+|---|---|---|
+| ``observation`` | (B, 10) float32 | Table-2 features in [-1, 1] (``fe3lite.layout.OBS``) |
+| ``action`` | (B,) int64 | heading offset index 0..90 (offset = index - 45 deg) |
+| ``reward`` | (B, 1) float32 | SPEC 4.4, computed in the step kernel from ``SimConfig.reward`` |
+| ``terminated`` | (B, 1) bool | resolved (clear line of sight) or NMAC |
+| ``truncated`` | (B, 1) bool | agent / simulation time limit, or an idle row (see ``valid``) |
+| ``valid`` | (B,) bool | this row carried a real transition in this step |
+| ``scenario`` | (B,) int64 | index of the scenario in the env's scenario table (-1: idle) |
+
+Scenario schedule. ``schedule="cycle"`` hands scenarios 0, 1, 2, ... (mod N) to rows as they
+reset, forever. ``schedule="epoch"`` runs each scenario of the table once per epoch
+(``start_epoch()``); rows with nothing left to run are *idle*: their steps are flagged
+``valid=False`` and ``truncated=True`` so that TorchRL resets them, and training code drops
+them before the replay buffer. Scenarios whose conflict is never detected are counted in
+``never_detected`` and never trained on.
+
+The simulator buffers are used by the kernels in place; the env hands TorchRL a copy of the
+per-step outputs (obs, reward, flags: a few floats per row), so that TensorDicts kept by the
+caller never change under it.
+"""
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from fe3lite.layout import OBS, OBS_DIM, F, Phase, S
+from fe3lite.scenarios import ScenarioSet, validate_table
+
+# per-episode outcome columns kept for the epoch metrics (state float / flag int)
+_RESULT_STATE = ("min_sep_connected_m", "end_tc_s", "extra_energy_j", "route_energy_j", "own_energy_j",
+                 "connect_tc_s")
+_RESULT_FLAGS = ("resolved", "nmac", "truncated", "steps", "phase")
+
+
+class Fe3liteEnv(EnvBase):
+    """Batched TorchRL env over ``sim``; see the module docstring for keys and schedules."""
+
+    batch_locked = True
+
+    def __init__(self, sim, scenarios, *, schedule: str = "cycle", validate_actions: bool = True):
+        if schedule not in ("cycle", "epoch"):
+            raise ValueError(f"schedule={schedule!r} is invalid: must be 'cycle' or 'epoch'")
+        b = sim.batch_size
+        super().__init__(device=sim.device, batch_size=torch.Size([b]))
+        self.sim = sim
+        self.schedule = schedule
+        self.validate_actions = validate_actions
+        if isinstance(scenarios, ScenarioSet):
+            table = scenarios.tensor(sim.device)
+        else:
+            if not isinstance(scenarios, torch.Tensor):
+                raise TypeError(f"scenarios: expected a ScenarioSet or a (N, 16) tensor, got {type(scenarios).__name__}")
+            validate_table(scenarios.detach().cpu().double().numpy(), "scenarios")
+            table = scenarios.to(device=sim.device, dtype=torch.float32).contiguous()
+        self.table = table
+        self.n_scenarios = table.shape[0]
+        self.scenario_index = torch.full((b,), -1, dtype=torch.int64, device=self.device)
+        self._next = torch.zeros((), dtype=torch.int64, device=self.device)
+        self._limit = torch.full((), self.n_scenarios if schedule == "epoch" else 2 ** 62, dtype=torch.int64,
+                                 device=self.device)
+        self._order = torch.arange(self.n_scenarios, device=self.device)
+        n = self.n_scenarios
+        self.results = {k: torch.zeros(n + 1, device=self.device) for k in _RESULT_STATE}
+        self.results.update({k: torch.zeros(n + 1, dtype=torch.int64, device=self.device) for k in _RESULT_FLAGS})
+        self._make_specs()
+
+    def _make_specs(self):
+        b = self.batch_size
+        lo = torch.tensor([-1.0] * OBS_DIM)
+        self.observation_spec = Composite(
+            observation=Bounded(low=lo.expand(*b, OBS_DIM), high=(-lo).expand(*b, OBS_DIM), shape=(*b, OBS_DIM),
+                                dtype=torch.float32, device=self.device),
+            valid=Categorical(2, shape=b, dtype=torch.bool, device=self.device),
+            scenario=Unbounded(shape=b, dtype=torch.int64, device=self.device),
+            shape=b, device=self.device)
+        self.action_spec = Categorical(self.sim.n_actions, shape=b, dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            shape=b, device=self.device)
+
+    # ------------------------------------------------------------------ schedule --
+    def start_epoch(self, order=None):
+        """Epoch schedule: queue every scenario once (in ``order`` if given) and free all rows."""
+        if self.schedule != "epoch":
+            raise RuntimeError("start_epoch() needs schedule='epoch'")
+        if order is not None:
+            order = torch.as_tensor(order, dtype=torch.int64, device=self.device)
+            if sorted(order.tolist()) != list(range(self.n_scenarios)):
+                raise ValueError(f"order must be a permutation of 0..{self.n_scenarios - 1}")
+            self._order = order
+        self._next.zero_()
+        for v in self.results.values():
+            v.zero_()
+        self.sim.flags[:, F.phase] = Phase.EMPTY
+        self.scenario_index.fill_(-1)
+
+    def epoch_finished(self) -> bool:
+        """All scenarios of the epoch handed out and no row still connected (one host sync)."""
+        return bool((self._next >= self._limit) & ~self.sim.connected.any())
+
+    def epoch_results(self) -> dict:
+        """Per-scenario outcomes of the current epoch as NumPy arrays (names as fe3lite.rollout)."""
+        return {k: v[:-1].cpu().numpy() for k, v in self.results.items()}
+
+    @property
+    def never_detected(self) -> int:
+        return int((self.results["phase"][:-1] == Phase.NO_CONFLICT).sum())
+
+    # ------------------------------------------------------------------ EnvBase ---
+    def _reset(self, tensordict=None, **kwargs):
+        b = self.batch_size[0]
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(b)
+        if mask is None:
+            mask = torch.ones(b, dtype=torch.bool, device=self.device)
+        # hand out the next scenarios to the rows being reset, in row order, without a host sync
+        rank = torch.cumsum(mask.long(), 0) - 1
+        slot = self._next + rank
+        has = mask & (slot < self._limit)
+        pos = torch.remainder(slot, self.n_scenarios)
+        idx = torch.where(has, self._order[pos], torch.full_like(pos, -1))
+        self._next += mask.long().sum()
+        src = self.table[idx.clamp(min=0)]
+        self.scenario_index = torch.where(mask, idx, self.scenario_index)
+        self.sim.flags[:, F.phase] = torch.where(mask & ~has, Phase.EMPTY, self.sim.flags[:, F.phase])
+        self.sim.reset(src, has, check=False)
+        if self.schedule == "epoch":
+            # record never-detected scenarios so that they are reported, not trained on
+            nd = has & (self.sim.flags[:, F.phase] == Phase.NO_CONFLICT)
+            self.results["phase"].scatter_(0, torch.where(nd, idx, self.n_scenarios), Phase.NO_CONFLICT)
+        obs = torch.where(has.unsqueeze(-1), self.sim.obs, torch.zeros_like(self.sim.obs))
+        false = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
+        return TensorDict({"observation": obs, "valid": self.sim.connected.clone(),
+                           "scenario": self.scenario_index.clone(), "done": false, "terminated": false.clone(),
+                           "truncated": false.clone()}, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict):
+        action = tensordict["action"]
+        if action.dtype != torch.int64 or not action.is_contiguous():
+            action = action.to(torch.int64).contiguous()
+        valid = self.sim.connected.clone()
+        self.sim.step(action.reshape(self.batch_size[0]), check=self.validate_actions)
+        flags = self.sim.flags
+        terminated = (flags[:, F.terminated] != 0) & valid
+        truncated = ((flags[:, F.truncated] != 0) & valid) | ~valid
+        ended = valid & (terminated | truncated)
+        if self.schedule == "epoch":
+            slot = torch.where(ended, self.scenario_index, torch.full_like(self.scenario_index, self.n_scenarios))
+            slot = slot.clamp(min=0)
+            for k in _RESULT_STATE:
+                self.results[k].scatter_(0, slot, self.sim.state[:, getattr(S, k)])
+            for k in _RESULT_FLAGS:
+                self.results[k].scatter_(0, slot, flags[:, getattr(F, k)].long())
+        reward = torch.where(valid, self.sim.state[:, S.reward], 0.0).unsqueeze(-1)
+        return TensorDict({
+            "observation": self.sim.obs.clone(), "reward": reward, "valid": valid,
+            "scenario": self.scenario_index.clone(),
+            "done": (terminated | truncated).unsqueeze(-1), "terminated": terminated.unsqueeze(-1),
+            "truncated": truncated.unsqueeze(-1),
+        }, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed):
+        # the simulator is deterministic; randomness lives in the scenario table and the policy
+        return seed
+
+
+def obs_names():
+    return [c.name for c in OBS.columns]
+
+
+def outcome_arrays(results: dict) -> dict:
+    """Epoch results as the column dict ``fe3lite.metrics.set_metrics`` reads."""
+    out = dict(results)
+    out["terminated"] = np.asarray(out["resolved"]) | np.asarray(out["nmac"])
+    return out

@@ -1,0 +1,242 @@
+"""Double DQN learners: the plain TorchRL one and a fused one with the same maths.
+
+Both minimise, over a uniformly sampled mini-batch of the replay buffer,
+
+    L(theta) = mean_i ( Q(s_i, a_i; theta) - y_i )^2,
+    y_i = r_i + gamma (1 - terminated_i) Q(s'_i, argmax_a Q(s'_i, a; theta); theta^-)
+
+(memorandum Eq. 3; TorchRL's ``DQNLoss(loss_function="l2", double_dqn=True)`` omits the 1/2,
+which Adam's scale invariance makes immaterial), with Adam, and soft-update the target
+network once per collected time step, theta^- <- zeta theta^- + (1 - zeta) theta.
+
+``TorchRLLearner`` is assembled from library parts (DQNLoss, value estimator, SoftUpdate,
+ReplayBuffer.sample). ``FusedLearner`` does the same update with a hand-written forward and
+backward pass of the MLP (no autograd graph, no TensorDict per update), sampling straight from
+the replay buffer's storage on the training device and keeping the loss statistics on device,
+so that its update loop makes no host round-trip. ``tests/test_learner.py`` checks that the two
+give the same loss, gradients and parameters on the same batch.
+"""
+
+import copy
+
+import torch
+from torch import nn
+from torchrl.modules import QValueActor
+from torchrl.objectives import DQNLoss, SoftUpdate
+
+
+def make_actor(qnet: nn.Module, action_spec):
+    return QValueActor(qnet, in_keys=["observation"], spec=action_spec)
+
+
+class TorchRLLearner:
+    """DQNLoss(l2, double_dqn, delay_value) + Adam + SoftUpdate, sampling with rb.sample()."""
+
+    name = "torchrl"
+
+    def __init__(self, actor, replay, *, lr, gamma, soft_update_zeta, batch_size):
+        self.loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True)
+        self.loss.make_value_estimator(gamma=gamma)
+        self.updater = SoftUpdate(self.loss, eps=soft_update_zeta)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=lr)
+        self.replay = replay
+        self.batch_size = batch_size
+        self.loss_sum = torch.zeros((), device=_device(actor))
+        self.count = 0
+
+    def update_on(self, batch):
+        out = self.loss(batch)
+        self.optim.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        self.optim.step()
+        self.loss_sum += out["loss"].detach()
+        self.count += 1
+
+    def update(self, n: int):
+        for _ in range(n):
+            self.update_on(self.replay.sample(self.batch_size))
+
+    def soft_update(self):
+        self.updater.step()
+
+    def target_parameters(self):
+        return list(self.loss.target_value_network_params.flatten_keys().values())
+
+    def state_dict(self):
+        return {"optim": self.optim.state_dict(), "target": self.loss.target_value_network_params.state_dict()}
+
+    def load_state_dict(self, sd):
+        self.optim.load_state_dict(sd["optim"])
+        self.loss.target_value_network_params.load_state_dict(sd["target"])
+
+    def take_stats(self):
+        mean = (self.loss_sum / max(self.count, 1)).item()
+        self.loss_sum.zero_()
+        self.count = 0
+        return {"td_loss": mean}
+
+
+def _device(module):
+    return next(module.parameters()).device
+
+
+class FusedLearner:
+    """The same Double DQN update with a manual MLP forward/backward and fused Adam.
+
+    qnet must be an ``nn.Sequential`` of Linear layers separated by one kind of elementwise
+    activation (LeakyReLU, ReLU or Tanh), as built by ``rl.policy.build_qnet``.
+    """
+
+    name = "fused"
+
+    def __init__(self, qnet: nn.Sequential, replay, *, lr, gamma, soft_update_zeta, batch_size):
+        self.qnet = qnet
+        self.linears = [m for m in qnet if isinstance(m, nn.Linear)]
+        acts = [m for m in qnet if not isinstance(m, nn.Linear)]
+        if len(acts) != len(self.linears) - 1 or len({type(a) for a in acts}) > 1:
+            raise ValueError("FusedLearner needs Linear layers separated by one kind of activation")
+        self.act = acts[0] if acts else None
+        self.params = [p for lin in self.linears for p in (lin.weight, lin.bias)]
+        self.target = [p.detach().clone() for p in self.params]
+        dev = self.params[0].device
+        # a regular torch Adam holds the state (so state_dict() and checkpoints are standard);
+        # the step itself calls the fused Adam kernel directly, skipping Optimizer.step's
+        # Python overhead (~0.2 ms per call on CPU, more than the kernel itself)
+        self.optim = torch.optim.Adam(self.params, lr=lr, fused=True)
+        for prm in self.params:
+            self.optim.state[prm] = {"step": torch.zeros((), dtype=torch.float32, device=dev),
+                                     "exp_avg": torch.zeros_like(prm), "exp_avg_sq": torch.zeros_like(prm)}
+        self._adam_state()
+        self.replay = replay
+        self.gamma = gamma
+        self.tau = 1.0 - soft_update_zeta
+        self.batch_size = batch_size
+        self.loss_sum = torch.zeros((), device=dev)
+        self.count = 0
+        self._views = None
+
+    def _adam_state(self):
+        st = [self.optim.state[prm] for prm in self.params]
+        self._steps = [s["step"] for s in st]
+        self._exp_avg = [s["exp_avg"] for s in st]
+        self._exp_avg_sq = [s["exp_avg_sq"] for s in st]
+        g = self.optim.param_groups[0]
+        self._adam_kw = dict(amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
+                             weight_decay=g["weight_decay"], eps=g["eps"], maximize=False, grad_scale=None,
+                             found_inf=None)
+
+    def _adam_step(self, grads):
+        """torch.optim.Adam(fused=True).step(), minus the Python wrapper."""
+        torch._foreach_add_(self._steps, 1)
+        torch._fused_adam_(self.params, grads, self._exp_avg, self._exp_avg_sq, [], self._steps, **self._adam_kw)
+
+    # -- activation and the backward of the activation
+    def _act(self, z):
+        a = self.act
+        if isinstance(a, nn.LeakyReLU):
+            return torch.nn.functional.leaky_relu(z, a.negative_slope)
+        if isinstance(a, nn.ReLU):
+            return torch.relu(z)
+        return torch.tanh(z)
+
+    def _act_backward(self, g, z, h):
+        a = self.act
+        if isinstance(a, nn.LeakyReLU):
+            return torch.ops.aten.leaky_relu_backward(g, z, a.negative_slope, False)
+        if isinstance(a, nn.ReLU):
+            return torch.ops.aten.threshold_backward(g, h, 0.0)
+        return torch.ops.aten.tanh_backward(g, h)
+
+    def _forward(self, x, params, keep=False):
+        zs, hs = [], [x]
+        h = x
+        n = len(params) // 2
+        for k in range(n):
+            z = torch.addmm(params[2 * k + 1], h, params[2 * k].t())
+            if k < n - 1:
+                h = self._act(z)
+                if keep:
+                    zs.append(z)
+                    hs.append(h)
+            else:
+                h = z
+        return h, zs, hs
+
+    def loss_and_grads(self, obs, action, reward, next_obs, terminated):
+        """Loss and gradients of the Double DQN objective on one batch (no optimiser step)."""
+        p = [t.detach() for t in self.params]
+        b = obs.shape[0]
+        # one online pass over [s; s'] (the s' half is only used for the argmax)
+        q_both, zs, hs = self._forward(torch.cat([obs, next_obs]), p, keep=True)
+        q, q_next_online = q_both[:b], q_both[b:]
+        zs = [z[:b] for z in zs]
+        hs = [h[:b] for h in hs]
+        with torch.no_grad():
+            q_next_target, _, _ = self._forward(next_obs, self.target)
+            a_star = q_next_online.argmax(dim=-1, keepdim=True)
+            v_next = q_next_target.gather(-1, a_star)
+            y = reward + self.gamma * (1.0 - terminated) * v_next
+        a = action.unsqueeze(-1)
+        q_sa = q.gather(-1, a)
+        td = q_sa - y
+        loss = (td * td).mean()
+        g = torch.zeros_like(q).scatter_(-1, a, td * (2.0 / td.shape[0]))
+        grads = [None] * len(p)
+        n = len(p) // 2
+        for k in range(n - 1, -1, -1):
+            grads[2 * k] = g.t().mm(hs[k])
+            grads[2 * k + 1] = g.sum(0)
+            if k > 0:
+                g = self._act_backward(g.mm(p[2 * k]), zs[k - 1], hs[k])
+        return loss, grads
+
+    def _storage_views(self):
+        st = self.replay.storage._storage
+        self._views = (st["observation"], st["action"], st["next", "reward"], st["next", "observation"],
+                       st["next", "terminated"])
+        return self._views
+
+    def sample(self):
+        obs, act, rew, nobs, term = self._views or self._storage_views()
+        idx = torch.randint(len(self.replay), (self.batch_size,), device=obs.device)
+        pick = lambda t: torch.index_select(t, 0, idx)  # noqa: E731
+        return pick(obs), pick(act), pick(rew).reshape(-1, 1), pick(nobs), pick(term).reshape(-1, 1).to(obs.dtype)
+
+    def update_on(self, obs, action, reward, next_obs, terminated):
+        loss, grads = self.loss_and_grads(obs, action, reward, next_obs, terminated)
+        self._adam_step(grads)
+        self.loss_sum += loss
+        self.count += 1
+
+    def update(self, n: int):
+        for _ in range(n):
+            self.update_on(*self.sample())
+
+    @torch.no_grad()
+    def soft_update(self):
+        torch._foreach_lerp_(self.target, [p.detach() for p in self.params], self.tau)
+
+    def target_parameters(self):
+        return self.target
+
+    def state_dict(self):
+        return {"optim": self.optim.state_dict(), "target": [t.clone() for t in self.target]}
+
+    def load_state_dict(self, sd):
+        self.optim.load_state_dict(sd["optim"])
+        self._adam_state()
+        for t, s in zip(self.target, sd["target"]):
+            t.copy_(s)
+
+    def take_stats(self):
+        mean = (self.loss_sum / max(self.count, 1)).item()
+        self.loss_sum.zero_()
+        self.count = 0
+        return {"td_loss": mean}
+
+
+def clone_qnet(qnet):
+    return copy.deepcopy(qnet)
+
+
+LEARNERS = {"torchrl": TorchRLLearner, "fused": FusedLearner}

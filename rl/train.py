@@ -1,0 +1,283 @@
+"""Double DQN training with the memorandum's epoch protocol (SPEC 4.5, 4.6).
+
+Reads top to bottom: config -> seeding -> scenario sets -> env -> Q-network and exploration ->
+collector -> replay buffer -> learner -> for each epoch: collect every training scenario once
+with 100 updates per collected time step, validate greedily, log, checkpoint.
+
+Outputs in ``runs/<name>/``: ``config.json`` (the resolved config), ``metrics.csv`` and
+``metrics.jsonl`` (one row per epoch, prefixed ``train/``, ``eval/``, ``losses/``, ``time/``),
+``tb/`` (TensorBoard events), ``figures/`` (Figs 5-9 equivalents), ``checkpoints/last.pt``
+(everything needed to resume, written atomically every epoch), ``checkpoints/epoch_NNN.pt``
+(weights only) and ``final.json`` (the last validation metrics).
+"""
+
+import csv
+import io
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import EGreedyModule
+
+import fe3lite
+from fe3lite import metrics, rollout
+from fe3lite.config import ConfigError
+from fe3lite.layout import S
+from fe3lite.scenarios import write_json_atomic
+
+from .config import TrainConfig
+from .env import Fe3liteEnv, outcome_arrays
+from .learner import FusedLearner, TorchRLLearner, make_actor
+from .policy import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, GreedyPolicy, atomic_torch_save, build_qnet, read_checkpoint
+
+SET_METRICS = ("deconflicted_pct", "closest_connected_min_m", "closest_connected_mean_m", "tc_at_resolution_min_s",
+               "tc_at_resolution_mean_s", "total_energy_kj", "extra_energy_mean_kj", "nmac_count", "truncated_count",
+               "never_detected", "decisions_mean")
+EVAL_EXTRA = ("deconflicted_strict_pct", "los_after_resolution_count", "min_sep_after_m")
+
+
+def scenario_sets(cfg: TrainConfig):
+    train = fe3lite.generate("paper", cfg.train_scenarios, seed=cfg.train_seed, params={"side": cfg.train_side})
+    val = fe3lite.generate("paper", cfg.val_scenarios, seed=cfg.val_seed, params={"side": cfg.val_side})
+    return train, val
+
+
+def net_spec(cfg: TrainConfig, n_actions: int) -> dict:
+    return {"obs_dim": fe3lite.OBS_DIM, "n_actions": n_actions, "hidden": list(cfg.hidden),
+            "activation": cfg.activation}
+
+
+def _device(cfg: TrainConfig) -> torch.device:
+    arch = {"auto": "auto", "cpu": "cpu", "cuda": "cuda"}[cfg.device]
+    try:
+        rt = fe3lite.runtime.init(arch)
+    except RuntimeError as e:
+        raise ConfigError(f"TrainConfig.device={cfg.device!r}: {e}") from None
+    return rt.device
+
+
+class Trainer:
+    """Holds every piece of one run; ``run()`` trains to the configured number of epochs."""
+
+    def __init__(self, cfg: TrainConfig, out_dir, *, resume: bool = False, progress: bool = True):
+        self.cfg, self.out = cfg, Path(out_dir)
+        self.progress = progress
+        self.device = _device(cfg)
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.train_set, self.val_set = scenario_sets(cfg)
+        sim = fe3lite.Simulator(cfg.envs, cfg.sim, device=self.device)
+        self.env = Fe3liteEnv(sim, self.train_set, schedule="epoch", validate_actions=False)
+        self.n_actions = sim.n_actions
+        self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
+        self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
+        self.egreedy = EGreedyModule(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
+                                     annealing_num_steps=cfg.eps_anneal_transitions)
+        self.collector = Collector(self.env, TensorDictSequential(self.actor, self.egreedy),
+                                   frames_per_batch=cfg.envs, total_frames=-1, auto_register_policy_transforms=False)
+        self.replay = ReplayBuffer(storage=LazyTensorStorage(cfg.replay_size, device=self.device),
+                                   batch_size=cfg.batch_size)
+        kw = dict(lr=cfg.lr, gamma=cfg.gamma, soft_update_zeta=cfg.soft_update_zeta, batch_size=cfg.batch_size)
+        if cfg.learner == "fused":
+            self.learner = FusedLearner(self.qnet, self.replay, **kw)
+        else:
+            self.learner = TorchRLLearner(self.actor, self.replay, **kw)
+        self.val_sim = fe3lite.Simulator(cfg.val_scenarios, cfg.sim, device=self.device)
+        self.history = []
+        self.epoch = 0
+        self.transitions = 0
+        self.updates = 0
+        if resume:
+            self._load(self.out / "checkpoints" / "last.pt")
+        else:
+            if (self.out / "checkpoints" / "last.pt").exists():
+                raise FileExistsError(f"{self.out} already holds a run; use --resume to continue it or pick "
+                                      "another --name")
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.out / "config.json", cfg.to_dict())
+        from torch.utils.tensorboard import SummaryWriter
+        self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.epoch + 1 if resume else None)
+
+    # ------------------------------------------------------------------ one epoch -
+    def collect_epoch(self):
+        cfg, env = self.cfg, self.env
+        order = None
+        if cfg.shuffle:
+            order = torch.randperm(env.n_scenarios, device=self.device)
+        env.start_epoch(order)
+        self.collector.reset()
+        steps = 0
+        t_env = t_learn = 0.0
+        t0 = time.perf_counter()
+        for data in self.collector:
+            t1 = time.perf_counter()
+            data = data.reshape(-1)
+            batch = data[data["next", "valid"]]
+            n = batch.numel()
+            if n:
+                self.replay.extend(batch)
+                self.egreedy.step(n)
+                self.transitions += n
+            if len(self.replay) >= cfg.warmup_transitions and cfg.updates_per_step:
+                self.learner.update(cfg.updates_per_step)
+                self.updates += cfg.updates_per_step
+            self.learner.soft_update()
+            steps += 1
+            t2 = time.perf_counter()
+            t_env += t1 - t0
+            t_learn += t2 - t1
+            if env.epoch_finished():
+                break
+            t0 = time.perf_counter()
+        return steps, t_env, t_learn
+
+    def validate(self, policy=None):
+        policy = policy or GreedyPolicy(self.qnet)
+        return rollout.run(self.val_sim, self.val_set, policy, flyout=self.cfg.validate_with_flyout)
+
+    def run(self):
+        cfg = self.cfg
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=cfg.run_name, disable=not self.progress,
+                   dynamic_ncols=True)
+        while self.epoch < cfg.epochs:
+            t0 = time.perf_counter()
+            steps, t_env, t_learn = self.collect_epoch()
+            train_m = metrics.set_metrics(outcome_arrays(self.env.epoch_results()))
+            t1 = time.perf_counter()
+            val_m = metrics.set_metrics(self.validate())
+            t2 = time.perf_counter()
+            self.epoch += 1
+            row = {"epoch": self.epoch}
+            row.update({f"train/{k}": train_m[k] for k in SET_METRICS})
+            row.update({f"eval/{k}": val_m[k] for k in SET_METRICS + EVAL_EXTRA if k in val_m})
+            row.update({f"losses/{k}": v for k, v in self.learner.take_stats().items()})
+            row.update({
+                "train/epsilon": float(self.egreedy.eps), "train/transitions": self.transitions,
+                "train/updates": self.updates, "train/time_steps": steps,
+                "time/epoch_s": t2 - t0, "time/collect_s": t_env, "time/learn_s": t_learn, "time/validate_s": t2 - t1,
+                "time/sps": (train_m["decisions_mean"] * train_m["connected"]) / max(t1 - t0, 1e-9),
+                "time/updates_per_s": (steps * cfg.updates_per_step) / max(t_learn, 1e-9),
+            })
+            self.history.append(row)
+            for k, v in row.items():
+                if k != "epoch" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, self.epoch)
+            self.tb.flush()
+            self._write_metrics()
+            self._save()
+            bar.update(1)
+            bar.set_postfix(val=f"{val_m['deconflicted_pct']:.0f}%", train=f"{train_m['deconflicted_pct']:.0f}%",
+                            eps=f"{float(self.egreedy.eps):.2f}")
+        bar.close()
+        final = self.finish()
+        self.tb.close()
+        return final
+
+    def finish(self):
+        """Final validation (with fly-out), figures and final.json."""
+        from . import plots
+
+        val = self.validate()
+        final = metrics.set_metrics(val)
+        final["epochs"] = self.epoch
+        write_json_atomic(self.out / "final.json", final)
+        tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
+        np.savez(self.out / "tracks_val0.npz", **tracks)
+        plots.training_figures(self.history, self.out / "figures")
+        plots.track_figure(tracks, self.out / "figures" / "fig9_tracks.png",
+                           title=f"validation scenario 0, epoch {self.epoch}")
+        return final
+
+    # ------------------------------------------------------------------ files ----
+    def _write_metrics(self):
+        keys = list(self.history[0].keys())
+        for r in self.history:
+            keys += [k for k in r if k not in keys]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(self.history)
+        _write_text_atomic(self.out / "metrics.csv", buf.getvalue())
+        _write_text_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+
+    def _save(self):
+        ck = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "net": net_spec(self.cfg, self.n_actions), "qnet": self.qnet.state_dict(),
+            "run_config": self.cfg.to_dict(), "progress": {"epoch": self.epoch, "transitions": self.transitions,
+                                                           "updates": self.updates},
+        }
+        atomic_torch_save(ck, self.out / "checkpoints" / f"epoch_{self.epoch:03d}.pt")
+        ck.update({
+            "learner": self.learner.state_dict(), "egreedy": self.egreedy.state_dict(),
+            "replay": self.replay.state_dict(), "history": self.history,
+            "rng": {"torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else []},
+        })
+        atomic_torch_save(ck, self.out / "checkpoints" / "last.pt")
+
+    def _load(self, path):
+        ck = read_checkpoint(path, map_location=self.device)
+        saved = TrainConfig.from_dict(ck["run_config"])
+        if saved.to_dict() != {**self.cfg.to_dict(), "epochs": saved.epochs}:
+            diff = sorted(k for k, v in self.cfg.to_dict().items() if ck["run_config"].get(k) != v and k != "epochs")
+            raise ConfigError(f"--resume: the config differs from the run's saved config in {diff}")
+        self.qnet.load_state_dict(ck["qnet"])
+        self.learner.load_state_dict(ck["learner"])
+        self.egreedy.load_state_dict(ck["egreedy"])
+        self.replay.load_state_dict(ck["replay"])
+        if isinstance(self.learner, FusedLearner):
+            self.learner._views = None
+        self.history = list(ck["history"])
+        p = ck["progress"]
+        self.epoch, self.transitions, self.updates = p["epoch"], p["transitions"], p["updates"]
+        torch.set_rng_state(ck["rng"]["torch"].cpu())
+        if ck["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
+
+
+def _write_text_atomic(path, text):
+    import tempfile
+
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def first_scenario_tracks(val_set, cfg, policy, device) -> dict:
+    """Tracks of validation scenario 0 under the policy (for the Fig 9 equivalent)."""
+    sim = fe3lite.Simulator(1, cfg.sim, device=device)
+    rows = []
+
+    def hook(kind, s, n):
+        if kind == "end":
+            return
+        st = s.state[0].cpu().numpy()
+        # reset leaves the pair at the connection; each "step" point ends a connected segment
+        rows.append((st[S.time_s], st[S.own_x], st[S.own_y], st[S.intr_x], st[S.intr_y], st[S.offset_deg],
+                     kind in ("reset", "step")))
+
+    rollout.run(sim, val_set.select([0]), policy, flyout=True, on_event=hook)
+    a = np.array(rows, dtype=np.float64)
+    return {"time_s": a[:, 0], "own_xy": a[:, 1:3], "intr_xy": a[:, 3:5], "offset_deg": a[:, 5],
+            "connected": a[:, 6] > 0, "own_dest": val_set.table[0, 2:4], "intr_dest": val_set.table[0, 8:10],
+            "own_start": val_set.table[0, 0:2], "intr_start": val_set.table[0, 6:8]}
+
+
+def train(cfg: TrainConfig, out_dir=None, *, resume=False, progress=True) -> dict:
+    out_dir = Path(out_dir) if out_dir is not None else Path("runs") / cfg.run_name
+    return Trainer(cfg, out_dir, resume=resume, progress=progress).run()
