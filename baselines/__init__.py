@@ -1,0 +1,81 @@
+"""Conflict resolvers behind one interface, for comparison with the learned policy.
+
+A resolver is a policy for ``fe3lite.rollout.run``: ``resolver(sim) -> int64 tensor (B,)`` of
+action indices, computed with batched torch ops from the simulator's buffers (no Python
+loop over scenarios). Each has a ``name`` and ``describe()`` (its settings, for result files).
+
+| name         | what it does                                                              |
+|--------------|---------------------------------------------------------------------------|
+| ``none``     | fly the route (offset 0)                                                  |
+| ``mvp``      | Modified Voltage Potential, heading-only, ownship-only (``baselines.mvp``) |
+| ``exhaustive`` | best constant offset by batched search of all 91 (``baselines.exhaustive``) |
+| ``ddqn``     | greedy policy of a trained checkpoint (``rl.policy``)                     |
+
+``make("mvp:margin=1.1,quantise=nearest")`` builds a resolver from a spec string (the CLI's
+form): a name, optionally followed by ``:`` and comma-separated ``field=value`` settings of
+its config dataclass; ``make("ddqn", checkpoint=path)`` for a checkpoint.
+"""
+
+import dataclasses
+
+from fe3lite.config import ConfigError
+
+from .exhaustive import Exhaustive, ExhaustiveConfig
+from .mvp import MVP, MVPConfig
+from .simple import DDQN, NoResolution
+
+RESOLVERS = ("none", "mvp", "exhaustive", "ddqn")
+_CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig)}
+
+
+def _parse_value(field, text):
+    """A CLI value for a config field, by the field's type (int, str, or float / optional float)."""
+    if text.lower() in ("none", "null"):
+        return None
+    try:
+        if field.type is int:
+            return int(text)
+        if field.type is str:
+            return text
+        return float(text)
+    except ValueError:
+        raise ValueError(f"resolver setting {field.name}={text!r} is invalid: expected a number") from None
+
+
+def parse_spec(spec: str):
+    """'name[:field=value,...]' -> (name, {field: value}); raises naming what is allowed."""
+    name, _, rest = spec.partition(":")
+    if name not in RESOLVERS:
+        raise ValueError(f"resolver {name!r} is unknown; available: {', '.join(RESOLVERS)}")
+    settings = {}
+    if rest:
+        if name not in _CONFIGS:
+            raise ValueError(f"resolver {name!r} takes no settings (got {rest!r})")
+        fields = {f.name: f for f in dataclasses.fields(_CONFIGS[name][1])}
+        for item in rest.split(","):
+            key, eq, val = item.partition("=")
+            if not eq or key not in fields:
+                raise ValueError(f"resolver setting {item!r} is invalid: expected field=value with field one of "
+                                 f"{sorted(fields)}")
+            settings[key] = _parse_value(fields[key], val)
+    return name, settings
+
+
+def make(spec: str, *, checkpoint=None, device="cpu"):
+    """Build a resolver from a spec string (see module docstring)."""
+    name, settings = parse_spec(spec)
+    if name == "none":
+        return NoResolution()
+    if name == "ddqn":
+        if checkpoint is None:
+            raise ValueError("resolver 'ddqn' needs checkpoint=<path to a rl.policy checkpoint>")
+        return DDQN(checkpoint, device=device)
+    cls, cfg_cls = _CONFIGS[name]
+    try:
+        return cls(cfg_cls(**settings))
+    except TypeError as e:
+        raise ConfigError(f"{cfg_cls.__name__}: {e}") from None
+
+
+__all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NoResolution", "make",
+           "parse_spec"]
