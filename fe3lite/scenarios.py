@@ -209,7 +209,8 @@ def validate_table(table: np.ndarray, where: str = "scenarios"):
     def refuse(mask, col, allowed):
         if mask.any():
             r = int(np.argmax(mask))
-            raise ScenarioError(f"{where}.{col}[{r}] = {table[r, SCENARIO.index(col)]!r} is out of range: {allowed}")
+            raise ScenarioError(f"{where}.{col}[{r}] = {float(table[r, SCENARIO.index(col)])!r} is out of range: "
+                                f"{allowed}")
 
     for col in ("own_x0", "own_y0", "own_xd", "own_yd", "intr_x0", "intr_y0", "intr_xd", "intr_yd", "cp_x", "cp_y"):
         refuse(np.abs(table[:, SCENARIO.index(col)]) > 1e5, col, "|value| <= 100,000 m")
@@ -305,11 +306,14 @@ class ScenarioSet:
         except IsADirectoryError:
             raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
         try:
-            doc = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+            text = raw.decode("utf-8")
+            doc = json.loads(text, parse_constant=_refuse_constant)
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ScenarioError(f"{path}: not a JSON scenario file ({e})") from None
-        except ValueError as e:
-            raise ScenarioError(f"{path}: {e}") from None
+        except _NonFinite as e:
+            field, value = _first_non_finite(json.loads(text))
+            raise ScenarioError(f"{path}: {field} = {value}: every value must be a finite number "
+                                f"({e.literal} is not allowed)") from None
         return cls.from_json(doc, where=path)
 
     @classmethod
@@ -329,7 +333,10 @@ class ScenarioSet:
             raise ScenarioError(f"{where}: generator={gen!r} is unknown; expected one of "
                                 f"{sorted(GENERATORS) + ['custom']}")
         if gen in GENERATORS:
-            GENERATORS[gen][1].from_dict(doc["params"])
+            try:
+                GENERATORS[gen][1].from_dict(doc["params"])
+            except ScenarioError as e:
+                raise ScenarioError(f"{where}: {e}") from None
         elif not isinstance(doc["params"], dict):
             raise ScenarioError(f"{where}: params must be an object")
         seed, count, first = doc["seed"], doc["count"], doc.get("first_index", 0)
@@ -355,8 +362,26 @@ class ScenarioSet:
             raise ScenarioError(f"{where}: {e}") from None
 
 
+class _NonFinite(ValueError):
+    def __init__(self, literal):
+        super().__init__(literal)
+        self.literal = literal
+
+
 def _refuse_constant(name):
-    raise ValueError(f"non-finite number {name} in file: every value must be finite")
+    raise _NonFinite(name)
+
+
+def _first_non_finite(obj, where=""):
+    """(path, value) of the first NaN/Infinity in a parsed JSON document, e.g. 'scenarios.own_x0[3]'."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return where, obj
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        found = _first_non_finite(v, f"{where}[{k}]" if isinstance(k, int) else f"{where}.{k}" if where else k)
+        if found:
+            return found
+    return None
 
 
 def _column(data, name, count, where):
