@@ -107,8 +107,12 @@ def _is_int(x):
 
 
 def _check_seed(seed):
-    if seed is not None and not (_is_int(seed) and 0 <= seed < 2 ** 63):
-        raise TypeError(f"seed={seed!r} is invalid: must be None or an int in [0, 2**63)")
+    if seed is None:
+        return
+    if not _is_int(seed):
+        raise TypeError(f"seed={seed!r} is invalid: must be None or an int in [0, 2**63), got {type(seed).__name__}")
+    if not 0 <= seed < 2 ** 63:
+        raise ValueError(f"seed={seed!r} is invalid: must be None or an int in [0, 2**63)")
 
 
 class _ScenarioSource:
