@@ -171,12 +171,14 @@ class _ScenarioSource:
             return self.table[sel], {k: v[idx] for k, v in self.labels.items()}, idx
         table = torch.empty(len(indices), len(SCENARIO), dtype=torch.float32, device=self.device)
         labels = {k: np.empty(len(indices)) for k in ("relative_heading_deg", "side", "crossing_time_offset_s")}
-        for j, (seed, index) in enumerate(zip(seeds.tolist(), indices.tolist())):
-            t, lab = self._block(seed, index // self.BLOCK)
-            r = index % self.BLOCK
-            table[j] = t[r]
+        keys, which = np.unique(np.stack([seeds, indices // self.BLOCK], axis=1), axis=0, return_inverse=True)
+        for u, (seed, block) in enumerate(keys.tolist()):
+            rows = np.flatnonzero(which.reshape(-1) == u)
+            offset = indices[rows] % self.BLOCK
+            t, lab = self._block(seed, block)
+            table[torch.from_numpy(rows).to(self.device)] = t[torch.from_numpy(offset).to(self.device)]
             for k in labels:
-                labels[k][j] = lab[k][r]
+                labels[k][rows] = lab[k][offset]
         return table, labels, indices.copy()
 
 
