@@ -343,7 +343,7 @@ def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.temp
 
 
 @ti.func
-def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
+def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
     """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled."""
     u = vec2(state[i, S.route_ux], state[i, S.route_uy])
     n = vec2(u[1], -u[0])
@@ -352,7 +352,9 @@ def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t
     po, _ = _own(state, i)
     pi, _ = _intr(state, i)
     rel_o = po - cp
-    at_cpa = po + vo * ti.min(ti.max(t_cpa, 0.0), prm[P.lookahead]) - cp
+    # SPEC 4.1: the ownship's predicted position at the CPA (its current one if the CPA is past);
+    # not cut at the look-ahead, which would move it short of the conflict on first detection
+    at_cpa = po + vo * ti.max(t_cpa, 0.0) - cp
     rel = pi - po
     relv = vi - vo
     feats = ti.Vector([
@@ -370,7 +372,7 @@ def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t
 @ti.func
 def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_row(prm, state, flags, i)
-    write_obs(prm, state, obs, i, t_cpa, vo, vi)
+    write_obs(state, obs, i, t_cpa, vo, vi)
     return conflict, vi
 
 

@@ -318,7 +318,7 @@ def line_of_sight_clear(prm, st, fl, vi):
     return clear
 
 
-def observation_features(prm, st, t_cpa, vo, vi):
+def observation_features(st, t_cpa, vo, vi):
     """The ten Table-2 quantities of the row in SI units, route frame, mirrored (unscaled)."""
     u = vec2(st[S.route_ux], st[S.route_uy])
     n = vec2(u[1], -u[0])
@@ -327,7 +327,7 @@ def observation_features(prm, st, t_cpa, vo, vi):
     po, _ = _own(st)
     pi, _ = _intr(st)
     rel_o = po - cp
-    at_cpa = po + vo * min(max(t_cpa, 0.0), prm[P.lookahead]) - cp
+    at_cpa = po + vo * max(t_cpa, 0.0) - cp          # predicted position at the CPA (SPEC 4.1)
     rel = pi - po
     relv = vi - vo
     return np.array([
@@ -344,13 +344,13 @@ def scale_observation(feats):
     return np.clip(2.0 * (feats - OBS_LO) / (OBS_HI - OBS_LO) - 1.0, -1.0, 1.0)
 
 
-def write_obs(prm, st, ob, t_cpa, vo, vi):
-    ob[:] = scale_observation(observation_features(prm, st, t_cpa, vo, vi))
+def write_obs(st, ob, t_cpa, vo, vi):
+    ob[:] = scale_observation(observation_features(st, t_cpa, vo, vi))
 
 
 def finish_detection(prm, st, fl, ob):
     conflict, t_cpa, vo, vi = detect_row(prm, st, fl)
-    write_obs(prm, st, ob, t_cpa, vo, vi)
+    write_obs(st, ob, t_cpa, vo, vi)
     return conflict, vi
 
 

@@ -138,10 +138,9 @@ def test_observation_is_the_scaled_table2_features():
     sim.step(torch.from_numpy(rng.integers(0, 91, 24)))
     st = sim.state.double().numpy()
     fl = sim.flags.numpy()
-    prm = pack(sim.config)
     for i in range(24):
         t_cpa = st[i, S.t_cpa_s]
         vo, vi = ref._velocities(st[i], fl[i])
-        feats = ref.observation_features(prm, st[i], t_cpa, vo, vi)
+        feats = ref.observation_features(st[i], t_cpa, vo, vi)
         np.testing.assert_allclose(sim.obs[i].numpy(), ref.scale_observation(feats), atol=2e-5)
     assert sim.obs.abs().max() <= 1.0 and torch.isfinite(sim.obs).all()
