@@ -13,6 +13,7 @@ import torch
 from fe3lite.layout import F, S
 
 EPS_V2 = 1e-6   # |v|^2 (m^2/s^2) below this: no relative motion, same threshold as the kernels
+FLYOUT_TOLERANCE_M = 1.0   # a fly-out shorter than the straight distance left by more than this is invalid
 
 
 def center_action(sim) -> int:

@@ -5,8 +5,11 @@ default) into one large simulator batch; each replica holds its offset until its
 ends (resolved, NMAC or truncated), is then flown out direct to the destination, and the
 resolver picks, per scenario, the *feasible* offset with the least extra energy:
 
-- feasible: resolved, no NMAC while connected, and neither a loss of separation
-  (``los_after``) nor an NMAC after the resolution during the fly-out;
+- feasible: resolved, no NMAC while connected, neither a loss of separation
+  (``los_after``) nor an NMAC after the resolution during the fly-out, and a fly-out that
+  really flew at least the straight distance left (the kernel's arrival test can place an
+  ownship that must turn back more than ~105 deg on its destination at once, see
+  ``baselines.evaluate``; such replicas would look cheap and are excluded);
 - extra energy ``dE_t`` (``energy="flyout"``, the default): measured whole-flight ownship
   energy minus the original route's energy, i.e. what the flight really cost, direct leg
   and its turn included. ``energy="termination"`` ranks by the simulator's estimate at the
@@ -34,7 +37,7 @@ from fe3lite.config import ConfigError
 from fe3lite.layout import F, Phase, S
 from fe3lite.sim import Simulator
 
-from .common import center_action
+from .common import FLYOUT_TOLERANCE_M, center_action
 
 ENERGIES = ("flyout", "termination")
 
@@ -65,6 +68,7 @@ class SearchResult:
     nmac_after: torch.Tensor      # bool
     delta_e_j: torch.Tensor       # float64, the ranking energy
     min_sep_m: torch.Tensor       # float64, closest distance while connected and after
+    flyout_ok: torch.Tensor       # bool, the fly-out flew at least the straight distance left
     feasible: torch.Tensor        # bool
     action: torch.Tensor          # int64 (n,), the chosen action index
     feasible_count: torch.Tensor  # int64 (n,)
@@ -119,9 +123,16 @@ class Exhaustive:
             ss.flags.copy_(sim.flags[chunk].repeat_interleave(n_act, 0))
             ss.obs.copy_(sim.obs[chunk].repeat_interleave(n_act, 0))
             act = torch.arange(n_act, device=sim.device, dtype=torch.int64).repeat(n)
+            end_path = torch.full((n * n_act,), math.nan, dtype=torch.float32, device=sim.device)
+            end_dist = torch.full_like(end_path, math.nan)
             while bool(ss.connected.any()):
                 ss.step(act, check=False)
+                ended = ss.flags[:, F.phase] == Phase.ENDED
+                end_path = torch.where(ended & end_path.isnan(), ss.state[:, S.own_path_m], end_path)
+                end_dist = torch.where(ended & end_dist.isnan(), ss.state[:, S.dist_to_dest_m], end_dist)
             ss.flyout(ss.flags[:, F.phase] == Phase.ENDED)
+            flown = ss.state[:, S.own_path_m] - end_path
+            flyout_ok = ~(flown < end_dist - FLYOUT_TOLERANCE_M)      # NaN (never ended) compares False
             st = ss.state.view(n, n_act, -1)
             fl = ss.flags.view(n, n_act, -1)
             resolved = fl[..., F.resolved] != 0
@@ -133,10 +144,10 @@ class Exhaustive:
             else:
                 de = st[..., S.extra_energy_j].double()
             sep = torch.minimum(st[..., S.min_sep_connected_m], st[..., S.min_sep_after_m]).double()
-            parts.append((resolved, nmac, los_after, nmac_after, de, sep))
-        resolved, nmac, los_after, nmac_after, de, sep = (torch.cat(x) for x in zip(*parts))
-        feasible = resolved & ~nmac & ~los_after & ~nmac_after
-        fallback = resolved & ~nmac
+            parts.append((resolved, nmac, los_after, nmac_after, de, sep, flyout_ok.view(n, n_act)))
+        resolved, nmac, los_after, nmac_after, de, sep, flyout_ok = (torch.cat(x) for x in zip(*parts))
+        feasible = resolved & ~nmac & ~los_after & ~nmac_after & flyout_ok
+        fallback = resolved & ~nmac & flyout_ok
         inf = torch.full_like(de, math.inf)
         best = lambda key: order[key[:, order].argmin(1)]               # noqa: E731  (tie-break order)
         pick = best(torch.where(feasible, de, inf))
@@ -146,7 +157,7 @@ class Exhaustive:
         any_fb = fallback.any(1)
         action = torch.where(any_feas, pick, torch.where(any_fb, pick_fb, pick_sep))
         self.search_wall_s += time.perf_counter() - t0
-        return SearchResult(rows, resolved, nmac, los_after, nmac_after, de, sep, feasible, action,
+        return SearchResult(rows, resolved, nmac, los_after, nmac_after, de, sep, flyout_ok, feasible, action,
                             feasible.sum(1))
 
     @torch.no_grad()

@@ -3,11 +3,12 @@ resolver comparison (``experiments/compare.py``).
 
 Every set is a fixed generated scenario set (generator, parameters and seed below) plus the
 simulator configuration it is flown with. The seeds are reserved for evaluation: training
-scenarios must be drawn from other seeds (1001-1099 are never used for training).
+scenarios must be drawn from other seeds (2 and 1001-1099 are never used for training; the
+validation seed 2 is the one ``rl.config`` validates with by default, train seed 1).
 
 | name                  | count  | seed | scenarios                                            | simulator         |
 |-----------------------|--------|------|------------------------------------------------------|-------------------|
-| ``paper_validation``  | 100    | 1001 | paper family, intruder from the right (memorandum)   | default           |
+| ``paper_validation``  | 100    | 2    | paper family, intruder from the right (memorandum)   | default           |
 | ``test_10k``          | 10,000 | 1002 | paper family, both sides                             | default           |
 | ``stress_offset``     | 1,000  | 1003 | both sides, crossing-time offset U[-7, 7] s (d_cpa != 0, still < R_nmac) | default |
 | ``stress_speed``      | 1,000  | 1004 | both sides, ownship and intruder airspeed U[10, 20] m/s | default        |
@@ -24,10 +25,10 @@ from dataclasses import dataclass
 from .config import SimConfig
 from .scenarios import ScenarioSet, generate
 
-VALIDATION_SEED = 1001
+VALIDATION_SEED = 2
 TEST_SEED = 1002
 STRESS_SEEDS = {"stress_offset": 1003, "stress_speed": 1004, "stress_wind": 1005, "stress_late": 1006}
-RESERVED_SEEDS = range(1001, 1100)
+RESERVED_SEEDS = (VALIDATION_SEED, *range(1001, 1100))
 
 LATE_LOOKAHEAD_S = 90.0
 

@@ -1,0 +1,189 @@
+"""Run a resolver over an evaluation set and reduce the per-scenario outcomes to the
+comparison metrics (one definition, used by ``experiments/compare.py`` and the tests).
+
+Every run flies the scenarios out to the ownship's destination after the episode, so that
+whole-flight energy and the separation after the resolution are measured.
+
+Metrics of one (resolver, set), over the scenarios whose conflict was detected:
+
+| key | meaning |
+|---|---|
+| ``deconflicted_pct`` | resolved, no NMAC, and no loss of separation (nor NMAC) after the resolution |
+| ``resolved_pct`` | resolved before NMAC (the memorandum's success, fly-out ignored) |
+| ``nmac_count`` / ``truncated_count`` | NMAC while connected / episode hit the time limit |
+| ``los_after_count`` | resolved episodes whose fly-out came closer than the NMAC radius |
+| ``closest_min_m`` / ``closest_mean_m`` | closest ownship-intruder distance while connected |
+| ``tc_at_resolution_min_s`` / ``_mean_s`` | time to conflict when the episode resolved |
+| ``delta_e_mean_kj`` / ``delta_e_p95_kj`` | dE_t over deconflicted scenarios: whole-flight energy (fly-out) minus the original route's energy |
+| ``delta_e_ratio_to_exhaustive`` | sum of dE_t / sum of exhaustive's dE_t over the scenarios both deconflict |
+| ``delta_e_excess_mean_kj`` | mean of (dE_t - exhaustive's dE_t) over the same scenarios |
+| ``path_extension_mean_m`` | flown path minus the start-destination distance, deconflicted scenarios |
+| ``decisions_mean`` | decision steps per episode |
+| ``flyout_invalid_count`` | episodes whose fly-out flew less than the straight distance left (see below) |
+| ``wall_s`` | wall time of the run (simulation, resolver and fly-out) |
+
+Fly-out validity: the simulator's arrival test (``_kernels._fly_vehicle``) also declares a
+vehicle arrived when its step points away from the destination, which is meant for an
+overshoot but also fires when the ownship must turn more than ~105 deg back towards its
+destination at the start of the fly-out: it is then placed on the destination at once and
+its energy, path and post-resolution separation are undercounted. Such episodes are
+detected (fly-out path < distance left at the end of the episode - 1 m), counted in
+``flyout_invalid_count`` and left out of the energy and path statistics; the exhaustive
+search never picks such an offset. With a fixed kernel the count is 0 and nothing changes.
+"""
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fe3lite import rollout
+from fe3lite.layout import F, Phase, S
+from fe3lite.sim import Simulator
+
+from .common import FLYOUT_TOLERANCE_M
+
+METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_count", "truncated_count",
+           "los_after_count", "nmac_after_count", "closest_min_m", "closest_mean_m", "tc_at_resolution_min_s",
+           "tc_at_resolution_mean_s", "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
+           "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
+           "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")
+
+
+@dataclass
+class Run:
+    """One resolver on one evaluation set: per-scenario outcomes and derived arrays."""
+
+    resolver: str
+    evalset: str
+    outcomes: rollout.Outcomes
+    wall_s: float
+    relative_heading_deg: np.ndarray
+    route_length_m: np.ndarray
+    end_path_m: np.ndarray        # ownship path flown when the episode ended (NaN: no episode)
+    end_dist_to_dest_m: np.ndarray  # ownship distance to its destination when the episode ended
+
+    @property
+    def flyout_valid(self):
+        """False where the fly-out flew less than the straight distance that was left."""
+        flown = self.outcomes["own_path_m"] - self.end_path_m
+        bad = flown < self.end_dist_to_dest_m - FLYOUT_TOLERANCE_M
+        return ~np.nan_to_num(bad, nan=0.0).astype(bool)
+
+    @property
+    def conflict(self):
+        return np.asarray(self.outcomes["phase"]) != Phase.NO_CONFLICT
+
+    @property
+    def deconflicted(self):
+        o = self.outcomes
+        return (self.conflict & (o["resolved"] != 0) & (o["nmac"] == 0) & (o["los_after"] == 0)
+                & (o["nmac_after"] == 0))
+
+    @property
+    def delta_e_j(self):
+        """Whole-flight ownship energy minus the original route's energy (J), every scenario."""
+        return self.outcomes["own_energy_j"] - self.outcomes["route_energy_j"]
+
+
+class _EpisodeEnd:
+    """rollout hook: the ownship's path and distance to destination when each episode ended."""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.path, self.dist = [], []
+        self._path = torch.full((sim.batch_size,), math.nan, dtype=torch.float32, device=sim.device)
+        self._dist = torch.full_like(self._path, math.nan)
+
+    def __call__(self, kind, sim, rows):
+        if kind == "reset":
+            self._path.fill_(math.nan)
+            self._dist.fill_(math.nan)
+        elif kind == "step":
+            ended = sim.flags[:, F.phase] == Phase.ENDED
+            self._path = torch.where(ended, sim.state[:, S.own_path_m], self._path)
+            self._dist = torch.where(ended, sim.state[:, S.dist_to_dest_m], self._dist)
+        elif kind == "end":
+            self.path.append(self._path[:rows].double().cpu().numpy())
+            self.dist.append(self._dist[:rows].double().cpu().numpy())
+
+
+def run(resolver, evalset, *, batch_size: int = 10_000, device=None) -> Run:
+    """Fly ``resolver`` over every scenario of ``evalset`` (with fly-out) and time it."""
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+        raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
+    sim = Simulator(min(batch_size, len(evalset)), evalset.sim_config, device=device)
+    hook = _EpisodeEnd(sim)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        out = rollout.run(sim, evalset.scenarios, resolver, flyout=True, on_event=hook)
+    wall = time.perf_counter() - t0
+    sc = evalset.scenarios
+    length = np.hypot(sc.column("own_xd") - sc.column("own_x0"), sc.column("own_yd") - sc.column("own_y0"))
+    return Run(getattr(resolver, "name", type(resolver).__name__), evalset.name, out, wall,
+               sc.labels["relative_heading_deg"].copy(), length, np.concatenate(hook.path), np.concatenate(hook.dist))
+
+
+def _stat(x, fn):
+    return float(fn(x)) if len(x) else math.nan
+
+
+def summarize(r: Run, reference: Run | None = None) -> dict:
+    """The metrics of the module table for one run; ``reference`` is the exhaustive run on the
+    same set (for the energy ratio), or None."""
+    o = r.outcomes
+    c = r.conflict
+    n = int(c.sum())
+    pct = (lambda m: 100.0 * float((m & c).sum()) / n if n else math.nan)
+    resolved = c & (o["resolved"] != 0)
+    valid = r.flyout_valid
+    ok = r.deconflicted & valid           # energy and path statistics: measured fly-outs only
+    de = r.delta_e_j
+    out = {
+        "scenarios": len(o), "conflicts": n,
+        "deconflicted_pct": pct(r.deconflicted), "resolved_pct": pct(resolved),
+        "nmac_count": int((c & (o["nmac"] != 0)).sum()), "truncated_count": int((c & (o["truncated"] != 0)).sum()),
+        "los_after_count": int((resolved & (o["los_after"] != 0)).sum()),
+        "nmac_after_count": int((resolved & (o["nmac_after"] != 0)).sum()),
+        "closest_min_m": _stat(o["min_sep_connected_m"][c], np.min),
+        "closest_mean_m": _stat(o["min_sep_connected_m"][c], np.mean),
+        "tc_at_resolution_min_s": _stat(o["end_tc_s"][resolved], np.min),
+        "tc_at_resolution_mean_s": _stat(o["end_tc_s"][resolved], np.mean),
+        "delta_e_mean_kj": _stat(de[ok], np.mean) / 1000.0,
+        "delta_e_p95_kj": _stat(de[ok], lambda x: np.percentile(x, 95)) / 1000.0,
+        "delta_e_estimate_mean_kj": _stat(o["extra_energy_j"][ok], np.mean) / 1000.0,
+        "delta_e_ratio_to_exhaustive": math.nan, "delta_e_excess_mean_kj": math.nan, "paired_with_exhaustive": 0,
+        "path_extension_mean_m": _stat((o["own_path_m"] - r.route_length_m)[ok], np.mean),
+        "decisions_mean": _stat(o["steps"][c], np.mean),
+        "flyout_invalid_count": int((c & ~valid).sum()),
+        "wall_s": r.wall_s,
+    }
+    if reference is not None:
+        if len(reference.outcomes) != len(o):
+            raise ValueError(f"reference run has {len(reference.outcomes)} scenarios, this run {len(o)}: "
+                             "they must be the same evaluation set")
+        both = ok & reference.deconflicted & reference.flyout_valid
+        ref = reference.delta_e_j
+        out["paired_with_exhaustive"] = int(both.sum())
+        if both.any():
+            out["delta_e_ratio_to_exhaustive"] = float(de[both].sum() / ref[both].sum())
+            out["delta_e_excess_mean_kj"] = float((de[both] - ref[both]).mean()) / 1000.0
+    return out
+
+
+def aggregate(summaries: list) -> dict:
+    """Mean and spread (sample standard deviation; 0 for one run) of each metric over runs of
+    the same resolver with different training seeds: {key: {"mean", "std", "values"}}."""
+    if not summaries:
+        raise ValueError("aggregate: needs at least one summary")
+    out = {}
+    for k in summaries[0]:
+        vals = [float(s[k]) for s in summaries]
+        arr = np.array(vals, dtype=np.float64)
+        finite = arr[np.isfinite(arr)]
+        mean = float(finite.mean()) if len(finite) else math.nan
+        std = float(finite.std(ddof=1)) if len(finite) > 1 else (0.0 if len(finite) == 1 else math.nan)
+        out[k] = {"mean": mean, "std": std, "values": vals}
+    return out

@@ -1,0 +1,330 @@
+"""Resolver comparison: every resolver on every evaluation set, same scenarios, same metrics.
+
+    uv run python experiments/compare.py                     # none, mvp, exhaustive; all sets
+    uv run python experiments/compare.py --ddqn runs/s0/checkpoints/final.pt \\
+        runs/s1/checkpoints/final.pt runs/s2/checkpoints/final.pt   # + DDQN over 3 seeds
+    uv run python experiments/compare.py --sets paper_validation --count 8 --out /tmp/cmp  # smoke
+
+Sets are ``fe3lite.evalsets`` (``--count`` overrides every set's size, taking the first N
+scenarios of the same seed). Resolvers are ``baselines.make`` specs, e.g. ``mvp`` or
+``mvp:quantise=nearest,head_on_turn=bluesky``; each ``--ddqn`` checkpoint is one training
+seed, reported as mean and spread (sample std) over the seeds. The exhaustive search runs
+first on each set, as the reference of the energy ratio.
+
+Writes to ``--out`` (atomically): ``compare.json`` (all metrics, per-seed values, settings,
+machine, versions, wall times), ``compare.md`` (one table per set), ``success_energy.png``
+(success and dE_t per resolver and set), ``energy_vs_heading.png`` (success and dE_t against
+the relative heading), ``outcomes_<set>.npz`` (per-scenario outcomes of every run).
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+
+import numpy as np
+import torch
+
+import baselines
+from baselines import evaluate
+from fe3lite import evalsets, runtime
+
+DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive")
+
+# (metric key, column header, format) of the Markdown tables
+COLUMNS = (
+    ("deconflicted_pct", "deconflicted %", "{:.1f}"),
+    ("nmac_count", "NMAC", "{:.0f}"),
+    ("los_after_count", "LoS after", "{:.0f}"),
+    ("truncated_count", "trunc.", "{:.0f}"),
+    ("closest_min_m", "closest min (m)", "{:.1f}"),
+    ("closest_mean_m", "closest mean (m)", "{:.1f}"),
+    ("tc_at_resolution_min_s", "t_c at res. min (s)", "{:.1f}"),
+    ("tc_at_resolution_mean_s", "t_c at res. mean (s)", "{:.1f}"),
+    ("delta_e_mean_kj", "ΔE_t mean (kJ)", "{:.3f}"),
+    ("delta_e_p95_kj", "ΔE_t p95 (kJ)", "{:.3f}"),
+    ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.2f}"),
+    ("path_extension_mean_m", "path ext. (m)", "{:.1f}"),
+    ("decisions_mean", "decisions", "{:.1f}"),
+    ("flyout_invalid_count", "fly-out invalid", "{:.0f}"),
+    ("wall_s", "wall (s)", "{:.1f}"),
+)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sets", nargs="+", default=list(evalsets.NAMES), metavar="SET",
+                   help=f"evaluation sets (default: all): {', '.join(evalsets.NAMES)}")
+    p.add_argument("--resolvers", nargs="+", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
+                   help="resolver specs (default: none mvp exhaustive), e.g. mvp:margin=1.1")
+    p.add_argument("--ddqn", nargs="+", default=[], metavar="PATH", help="DDQN checkpoints, one per training seed")
+    p.add_argument("--count", type=int, default=None, help="override every set's size (first N scenarios)")
+    p.add_argument("--batch-size", type=int, default=10_000, help="simulator rows per rollout chunk")
+    p.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    args = p.parse_args(argv)
+    for s in args.sets:
+        if s not in evalsets.SETS:
+            p.error(f"--sets: {s!r} is unknown; available: {', '.join(evalsets.NAMES)}")
+    for spec in args.resolvers:
+        try:
+            name, _ = baselines.parse_spec(spec)
+        except ValueError as e:
+            p.error(f"--resolvers: {e}")
+        if name == "ddqn":
+            p.error("--resolvers: give DDQN checkpoints with --ddqn PATH [PATH ...]")
+    if len(set(args.resolvers)) != len(args.resolvers):
+        p.error(f"--resolvers: each spec at most once, got {args.resolvers}")
+    for path in args.ddqn:
+        if not os.path.isfile(path):
+            p.error(f"--ddqn: {path}: no such checkpoint file")
+    if args.count is not None and args.count < 1:
+        p.error(f"--count={args.count} is invalid: must be >= 1")
+    if args.batch_size < 1:
+        p.error(f"--batch-size={args.batch_size} is invalid: must be >= 1")
+    return args
+
+
+def _log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _clean(x):
+    """JSON-able copy: NaN/inf -> None, NumPy scalars -> Python."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _fmt(v, fmt):
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
+
+
+def markdown(results: dict) -> str:
+    """One table per set; DDQN cells are 'mean ± std' over the seeds."""
+    lines = ["# Resolver comparison", ""]
+    for set_name, block in results["sets"].items():
+        d = block["evalset"]
+        lines += [f"## {set_name}: {d['description']} ({d['count']} scenarios, seed {d['seed']}, "
+                  f"look-ahead {d['lookahead_s']:g} s)", ""]
+        lines.append("| resolver | " + " | ".join(h for _, h, _ in COLUMNS) + " |")
+        lines.append("|---|" + "---|" * len(COLUMNS))
+        for label, m in block["summary"].items():
+            cells = []
+            for key, _, fmt in COLUMNS:
+                if label == "ddqn":
+                    agg = m[key]
+                    cell = _fmt(agg["mean"], fmt)
+                    if cell != "–" and len(agg["values"]) > 1:
+                        cell += " ± " + _fmt(agg["std"], fmt)
+                else:
+                    cell = _fmt(m[key], fmt)
+                cells.append(cell)
+            name = label if label != "ddqn" else f"ddqn ({len(block['ddqn_seeds'])} seeds)"
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines += ["", f"Wall time of the set, all resolvers: {block['wall_s']:.1f} s.", ""]
+    lines.append(f"Total wall time: {results['wall_s']:.1f} s on {results['machine']['cpu']} "
+                 f"({results['machine']['cores']} cores, backend {results['backend']}).")
+    return "\n".join(lines) + "\n"
+
+
+def _publish(tmp, path):
+    """Rename tmp over path with the usual permissions (mkstemp creates files 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
+def _write_text_atomic(path, text):
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        _publish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _save_npz_atomic(path, arrays):
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=d)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        _publish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _savefig_atomic(fig, path):
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=d)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight")
+        _publish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _safe_key(label):
+    return "".join(ch if ch.isalnum() else "_" for ch in label)
+
+
+def plots(results, runs_by_set, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    set_names = list(results["sets"])
+    labels = list(next(iter(results["sets"].values()))["summary"])
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    width = 0.8 / max(len(labels), 1)
+    x = np.arange(len(set_names))
+    for j, label in enumerate(labels):
+        for ax, key in zip(axes, ("deconflicted_pct", "delta_e_mean_kj")):
+            vals, errs = [], []
+            for s in set_names:
+                m = results["sets"][s]["summary"][label]
+                if label == "ddqn":
+                    vals.append(m[key]["mean"])
+                    errs.append(m[key]["std"])
+                else:
+                    vals.append(m[key])
+                    errs.append(0.0)
+            vals = np.array([np.nan if v is None else v for v in vals], dtype=float)
+            errs = np.array([0.0 if (e is None or not np.isfinite(e)) else e for e in errs], dtype=float)
+            ax.bar(x + (j - (len(labels) - 1) / 2) * width, vals, width, yerr=errs if label == "ddqn" else None,
+                   label=label, capsize=3)
+    for ax, title in zip(axes, ("deconflicted (%)", "mean ΔE_t of deconflicted scenarios (kJ)")):
+        ax.set_xticks(x)
+        ax.set_xticklabels(set_names, rotation=20, ha="right")
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    _savefig_atomic(fig, os.path.join(out_dir, "success_energy.png"))
+    plt.close(fig)
+
+    # dE_t and success against the relative heading, on the largest set
+    big = max(set_names, key=lambda s: results["sets"][s]["evalset"]["count"])
+    runs = runs_by_set[big]
+    edges = np.arange(20.0, 161.0, 10.0)
+    centers = (edges[:-1] + edges[1:]) / 2
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    groups = {}
+    for label, r in runs.items():
+        groups.setdefault("ddqn" if label.startswith("ddqn[") else label, []).append(r)
+    for label, rs in groups.items():
+        succ, energy = [], []
+        for r in rs:
+            b = np.clip(np.digitize(r.relative_heading_deg, edges) - 1, 0, len(centers) - 1)
+            ok, de = r.deconflicted, r.delta_e_j / 1000.0
+            conflict = r.conflict
+            s_row, e_row = [], []
+            for k in range(len(centers)):
+                m = (b == k) & conflict
+                s_row.append(100.0 * ok[m].mean() if m.any() else np.nan)
+                e_row.append(de[m & ok].mean() if (m & ok).any() else np.nan)
+            succ.append(s_row)
+            energy.append(e_row)
+        with warnings.catch_warnings():          # an empty bin (no success) is NaN, not a warning
+            warnings.simplefilter("ignore", RuntimeWarning)
+            axes[0].plot(centers, np.nanmean(np.array(succ), 0), marker="o", label=label)
+            axes[1].plot(centers, np.nanmean(np.array(energy), 0), marker="o", label=label)
+    axes[0].set_title(f"{big}: deconflicted (%) vs relative heading")
+    axes[1].set_title(f"{big}: mean ΔE_t of deconflicted scenarios (kJ) vs relative heading")
+    for ax in axes:
+        ax.set_xlabel("relative heading (deg)")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    _savefig_atomic(fig, os.path.join(out_dir, "energy_vs_heading.png"))
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    rt = runtime.init()
+    os.makedirs(args.out, exist_ok=True)
+    specs = sorted(args.resolvers, key=lambda s: baselines.parse_spec(s)[0] != "exhaustive")  # reference first
+    t_all = time.perf_counter()
+    results = {"format": "fe3lite.compare", "version": 1, "backend": rt.backend, "machine": runtime.machine(),
+               "versions": runtime.versions(), "command": sys.argv if argv is None else ["compare.py", *argv],
+               "resolvers": {}, "sets": {}}
+    runs_by_set = {}
+    for set_name in args.sets:
+        es = evalsets.get(set_name, args.count)
+        t_set = time.perf_counter()
+        runs = {}
+        for spec in specs:
+            res = baselines.make(spec)
+            results["resolvers"][spec] = res.describe()
+            runs[spec] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
+            _log(f"{set_name:17s} {spec:28s} {runs[spec].wall_s:7.1f} s")
+        for i, path in enumerate(args.ddqn):
+            res = baselines.make("ddqn", checkpoint=path, device=rt.device)
+            results["resolvers"][f"ddqn[{i}]"] = res.describe()
+            runs[f"ddqn[{i}]"] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
+            _log(f"{set_name:17s} {'ddqn[' + str(i) + ']':28s} {runs[f'ddqn[{i}]'].wall_s:7.1f} s")
+        wall_set = time.perf_counter() - t_set
+        ref = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "exhaustive"), None)
+        summary = {spec: evaluate.summarize(runs[spec], ref) for spec in specs}
+        ordered = {s: summary[s] for s in args.resolvers}      # table rows in the order asked for
+        per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref) for i in range(len(args.ddqn))]
+        if per_seed:
+            ordered["ddqn"] = evaluate.aggregate(per_seed)
+        results["sets"][set_name] = {"evalset": es.describe(), "summary": ordered, "ddqn_seeds": list(args.ddqn),
+                                     "ddqn_per_seed": per_seed, "wall_s": wall_set}
+        runs_by_set[set_name] = runs
+        arrays = {}
+        for label, r in runs.items():
+            for col, v in r.outcomes.columns.items():
+                arrays[f"{_safe_key(label)}__{col}"] = v
+        arrays["relative_heading_deg"] = es.scenarios.labels["relative_heading_deg"]
+        arrays["side"] = es.scenarios.labels["side"]
+        _save_npz_atomic(os.path.join(args.out, f"outcomes_{set_name}.npz"), arrays)
+        _log(f"{set_name:17s} {'(all resolvers)':28s} {wall_set:7.1f} s")
+    results["wall_s"] = time.perf_counter() - t_all
+    if "paper_validation" in results["sets"]:
+        s = results["sets"]["paper_validation"]["summary"]
+        results["checks"] = {}
+        if "none" in s:
+            results["checks"]["none_deconflicts_0pct_of_paper_set"] = s["none"]["deconflicted_pct"] == 0.0
+        if "exhaustive" in s:
+            results["checks"]["exhaustive_deconflicts_100pct_of_paper_set"] = s["exhaustive"]["deconflicted_pct"] == 100.0
+    md = markdown(_clean(results))
+    _write_text_atomic(os.path.join(args.out, "compare.json"), json.dumps(_clean(results), indent=1, allow_nan=False))
+    _write_text_atomic(os.path.join(args.out, "compare.md"), md)
+    if not args.no_plots:
+        plots(_clean(results), runs_by_set, args.out)
+    print(md)
+    _log(f"wrote {args.out}/compare.json, compare.md" + ("" if args.no_plots else ", success_energy.png, "
+                                                           "energy_vs_heading.png"))
+    return results
+
+
+if __name__ == "__main__":
+    main()
