@@ -37,9 +37,9 @@ def check_tensor(name, t, *, dtype, shape, device):
     if t.dtype != dtype:
         raise TypeError(f"{name}: dtype is {t.dtype}, expected {dtype}")
     if t.device != device:
-        raise ValueError(f"{name}: tensor is on {t.device}, the simulator runs on {device}")
+        raise ValueError(f"{name}: tensor is on {t.device}, expected {device} (the device of the Taichi backend)")
     if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
         raise ValueError(f"{name}: shape is {tuple(t.shape)}, expected {want}")
     if not t.is_contiguous():
         raise ValueError(f"{name}: tensor is not contiguous; call .contiguous() first")
