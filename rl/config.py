@@ -53,7 +53,8 @@ class TrainConfig:
     eps_end: float = 0.25
     eps_anneal_transitions: int = 500_000
     learner: str = "fused"               # "fused" (fast, same maths) or "torchrl" (DQNLoss + Adam)
-    torch_threads: int = 0               # 0 = leave torch's default
+    torch_threads: int = 1               # torch intra-op threads (0: torch's default); one is fastest for a
+                                         # 64-wide MLP on a small CPU shared with the simulator's threads
     # simulator and reward (SPEC 2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -131,8 +132,11 @@ class TrainConfig:
 
 
 def _quick_sim():
-    # the default (non-paper) preset adds an NMAC penalty: SPEC 4.4 allows it where it helps
-    return SimConfig(reward=RewardConfig(w_nmac=-1.0))
+    # the non-paper presets measure the progress term in km and add an NMAC penalty (both allowed
+    # by SPEC 4.4 as config). With distance in m the progress reward, 0.02 per step at 20 m/s,
+    # adds up over an episode to more than the terminal reward, so holding the route into the
+    # NMAC returns more than resolving (see README, "Reward units").
+    return SimConfig(reward=RewardConfig(w_nmac=-1.0, distance_unit_m=1000.0))
 
 
 PRESETS = {

@@ -49,6 +49,14 @@ def scenario_sets(cfg: TrainConfig):
     return train, val
 
 
+def epsilon_at(cfg: TrainConfig, transitions: int) -> float:
+    """epsilon after ``transitions`` collected transitions: linear eps_init -> eps_end over
+    eps_anneal_transitions, then constant (SPEC 4.5). Computed in float64 from the count, so
+    it is exact and O(1) (TorchRL's EGreedyModule.step(n) loops n times in float32)."""
+    frac = min(transitions / cfg.eps_anneal_transitions, 1.0)
+    return cfg.eps_init + (cfg.eps_end - cfg.eps_init) * frac
+
+
 def net_spec(cfg: TrainConfig, n_actions: int) -> dict:
     return {"obs_dim": fe3lite.OBS_DIM, "n_actions": n_actions, "hidden": list(cfg.hidden),
             "activation": cfg.activation}
@@ -124,8 +132,8 @@ class Trainer:
             n = batch.numel()
             if n:
                 self.replay.extend(batch)
-                self.egreedy.step(n)
                 self.transitions += n
+                self.egreedy.eps.fill_(epsilon_at(cfg, self.transitions))
             if len(self.replay) >= cfg.warmup_transitions and cfg.updates_per_step:
                 self.learner.update(cfg.updates_per_step)
                 self.updates += cfg.updates_per_step
@@ -272,6 +280,9 @@ def first_scenario_tracks(val_set, cfg, policy, device) -> dict:
                      kind in ("reset", "step")))
 
     rollout.run(sim, val_set.select([0]), policy, flyout=True, on_event=hook)
+    t = val_set.table[0]
+    # the routes were flown straight from the origins up to the connection
+    rows.insert(0, (0.0, t[0], t[1], t[6], t[7], 0.0, False))
     a = np.array(rows, dtype=np.float64)
     return {"time_s": a[:, 0], "own_xy": a[:, 1:3], "intr_xy": a[:, 3:5], "offset_deg": a[:, 5],
             "connected": a[:, 6] > 0, "own_dest": val_set.table[0, 2:4], "intr_dest": val_set.table[0, 8:10],

@@ -1,0 +1,119 @@
+"""Double DQN learners: hand-calculated target, fused == TorchRL DQNLoss, epsilon schedule."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer
+from torchrl.modules import EGreedyModule
+
+from rl.learner import FusedLearner, TorchRLLearner, make_actor
+from rl.policy import build_qnet
+
+
+def _batch(n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    term = torch.rand(n, 1, generator=g) < 0.2
+    return TensorDict({
+        "observation": torch.rand(n, 10, generator=g) * 2 - 1,
+        "action": torch.randint(0, 91, (n,), generator=g),
+        "next": TensorDict({"observation": torch.rand(n, 10, generator=g) * 2 - 1,
+                            "reward": torch.randn(n, 1, generator=g), "terminated": term, "done": term,
+                            "truncated": torch.zeros(n, 1, dtype=torch.bool)}, [n]),
+    }, [n])
+
+
+def _pair(lr=1e-3):
+    torch.manual_seed(3)
+    q1 = build_qnet()
+    q2 = build_qnet()
+    q2.load_state_dict(q1.state_dict())
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
+    plain = TorchRLLearner(make_actor(q1, Categorical(91)), rb, lr=lr, gamma=0.99, soft_update_zeta=0.99, batch_size=64)
+    fused = FusedLearner(q2, rb, lr=lr, gamma=0.99, soft_update_zeta=0.99, batch_size=64)
+    return q1, q2, plain, fused, rb
+
+
+def _flat(b):
+    return (b["observation"], b["action"], b["next", "reward"], b["next", "observation"],
+            b["next", "terminated"].float())
+
+
+def test_double_dqn_target_against_hand_calculation():
+    q1, q2, plain, fused, _ = _pair()
+    with torch.no_grad():        # make the target net differ from the online net
+        for t in fused.target:
+            t.mul_(0.5)
+    b = _batch(16)
+    obs, act, rew, nobs, term = _flat(b)
+    loss, _ = fused.loss_and_grads(obs, act, rew, nobs, term)
+    # by hand in NumPy, float64: argmax with the online net, value with the target net
+    def mlp(x, params):
+        h = x
+        for k in range(0, len(params), 2):
+            h = h @ params[k].T + params[k + 1]
+            if k < len(params) - 2:
+                h = np.where(h > 0, h, 0.01 * h)
+        return h
+    on = [p.detach().double().numpy() for p in fused.params]
+    tg = [p.double().numpy() for p in fused.target]
+    x, xn = obs.double().numpy(), nobs.double().numpy()
+    a_star = mlp(xn, on).argmax(-1)
+    v = mlp(xn, tg)[np.arange(16), a_star]
+    y = rew.double().numpy()[:, 0] + 0.99 * (1 - term.double().numpy()[:, 0]) * v
+    q_sa = mlp(x, on)[np.arange(16), act.numpy()]
+    assert float(loss) == pytest.approx(np.mean((q_sa - y) ** 2), rel=1e-5)
+
+
+def test_fused_update_equals_torchrl_dqnloss():
+    """Same batch: same loss, same gradients, same parameters after the Adam step and the soft update."""
+    q1, q2, plain, fused, _ = _pair()
+    for seed in range(3):
+        b = _batch(64, seed)
+        out = plain.loss(b)
+        plain.optim.zero_grad()
+        out["loss"].backward()
+        grads_plain = [p.grad.clone() for p in q1.parameters()]
+        loss_f, grads_f = fused.loss_and_grads(*_flat(b))
+        assert float(loss_f) == pytest.approx(float(out["loss"].detach()), rel=1e-5)
+        for gp, gf in zip(grads_plain, grads_f):
+            torch.testing.assert_close(gf, gp, rtol=1e-4, atol=1e-6)
+        plain.optim.step()
+        fused._adam_step(grads_f)
+        for pp, pf in zip(q1.parameters(), q2.parameters()):
+            torch.testing.assert_close(pf, pp, rtol=1e-5, atol=1e-6)
+        plain.soft_update()
+        fused.soft_update()
+        for tp, tf in zip(plain.target_parameters(), fused.target_parameters()):
+            torch.testing.assert_close(tf, tp.data, rtol=1e-5, atol=1e-6)
+
+
+def test_fused_sampling_reads_the_replay_storage():
+    q1, q2, plain, fused, rb = _pair()
+    b = _batch(200)
+    rb.extend(b)
+    obs, act, rew, nobs, term = fused.sample()
+    assert obs.shape == (64, 10) and act.shape == (64,) and rew.shape == (64, 1)
+    # every sampled row is a row of the buffer, with its fields kept together
+    rows = {tuple(np.round(o.numpy(), 6)): i for i, o in enumerate(b["observation"])}
+    for o, a in zip(obs, act):
+        i = rows[tuple(np.round(o.numpy(), 6))]
+        assert int(b["action"][i]) == int(a)
+    fused.update(3)
+    assert fused.count == 3 and fused.take_stats()["td_loss"] > 0
+
+
+def test_epsilon_schedule_is_linear_in_transitions():
+    from rl.config import preset
+    from rl.train import epsilon_at
+
+    cfg = preset("paper")
+    for n, expect in ((0, 1.0), (100_000, 0.85), (250_000, 0.625), (500_000, 0.25), (900_000, 0.25)):
+        assert epsilon_at(cfg, n) == pytest.approx(expect, abs=1e-12)
+    # the value drives TorchRL's epsilon-greedy module: with eps=0 it never explores
+    eg = EGreedyModule(Categorical(91), eps_init=1.0, eps_end=0.0, annealing_num_steps=10)
+    eg.eps.fill_(0.0)
+    td = TensorDict({"action": torch.full((500,), 7)}, [500])
+    assert torch.all(eg(td)["action"] == 7)
+    eg.eps.fill_(1.0)
+    assert (eg(TensorDict({"action": torch.full((500,), 7)}, [500]))["action"] != 7).float().mean() > 0.9
