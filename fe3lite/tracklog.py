@@ -197,6 +197,8 @@ class TrackLogger:
     scenarios: the ScenarioSet being run (optional): its provenance goes in the metadata and
         its labels in ``/run/scenarios``.
     max_scenarios: log only the first N scenarios of the run (None: all).
+    first_index: scenario index given to the first row of the first batch (e.g. the index in
+        the full set when a one-scenario ``select`` is run); rows count up from it.
     scene / location: write the Foxglove SceneUpdate / LocationFix channels (the raw JSON
         channels are always written; the viewer needs only those).
     scene_every: write scene and fix messages every k-th sample (raw samples: every one).
@@ -204,7 +206,7 @@ class TrackLogger:
     """
 
     def __init__(self, path, *, metadata: dict | None = None, origin=DEFAULT_ORIGIN, scenarios=None,
-                 max_scenarios: int | None = None, scene: bool = True, location: bool = True, scene_every: int = 1,
+                 max_scenarios: int | None = None, first_index: int = 0, scene: bool = True, location: bool = True, scene_every: int = 1,
                  flush_interval_s: float = 1.0, chunk_size: int = 256 * 1024):
         from mcap.writer import Writer
 
@@ -213,6 +215,8 @@ class TrackLogger:
             raise TrackLogError(f"metadata: expected a dict, got {type(metadata).__name__}")
         if max_scenarios is not None and (not isinstance(max_scenarios, int) or max_scenarios < 0):
             raise TrackLogError(f"max_scenarios={max_scenarios!r} is invalid: must be an int >= 0 or None")
+        if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
+            raise TrackLogError(f"first_index={first_index!r} is invalid: must be an int >= 0")
         if not isinstance(scene_every, int) or scene_every < 1:
             raise TrackLogError(f"scene_every={scene_every!r} is invalid: must be an int >= 1")
         if not (isinstance(flush_interval_s, (int, float)) and flush_interval_s >= 0):
@@ -236,7 +240,8 @@ class TrackLogger:
         self._channels = {}
         self._metadata_written = False
         self._closed = False
-        self._next_scenario = 0     # index (in the run) of the first row of the next batch
+        self.first_index = first_index
+        self._next_scenario = first_index   # scenario index of the first row of the next batch
         self._batch = -1
         self._end_s = None          # log time (s) at which the last batch ended
         self._last_flush = time.monotonic()
@@ -310,7 +315,8 @@ class TrackLogger:
     on_event = __call__
 
     def _logged_rows(self, rows):
-        n = rows if self.max_scenarios is None else max(0, min(rows, self.max_scenarios - self._next_scenario))
+        done = self._next_scenario - self.first_index
+        n = rows if self.max_scenarios is None else max(0, min(rows, self.max_scenarios - done))
         return range(n)
 
     def _ns(self, t_s):
@@ -326,10 +332,10 @@ class TrackLogger:
             self._start_scenario(r, st[r], fl[r])
 
     def _labels(self, sid):
-        ss = self.scenario_set
-        if ss is None or sid >= len(ss):
+        ss, row = self.scenario_set, sid - self.first_index
+        if ss is None or not 0 <= row < len(ss):
             return None
-        return {k: float(v[sid]) for k, v in ss.labels.items()}
+        return {k: float(v[row]) for k, v in ss.labels.items()}
 
     def _start_scenario(self, r, s, f):
         sid = int(self._ids[r])

@@ -1,0 +1,86 @@
+"""``python -m viewer FILE``: serve a trajectory log in the browser, or plot/list it.
+
+    python -m viewer runs/<name>/eval.mcap                 # http://127.0.0.1:8080/
+    python -m viewer runs/<name>/eval.mcap --port 0        # any free port (printed)
+    python -m viewer runs/<name>/eval.mcap --png fig9.png --scenario 0
+    python -m viewer runs/<name>/eval.mcap --list
+    python -m viewer runs/live/live.mcap --follow          # live mode: tail a file being written
+
+Bad input (missing, empty, truncated or non-MCAP files) ends with a one-line message and
+exit status 2, never a traceback.
+"""
+
+import argparse
+import sys
+import time
+
+from .log import LogError, read_log
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m viewer", description="fe3lite trajectory-log viewer (viser)")
+    p.add_argument("file", help="an MCAP trajectory log, e.g. runs/<name>/eval.mcap")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
+    p.add_argument("--scenario", type=int, default=None, help="scenario index to show first / to plot")
+    p.add_argument("--time", type=float, default=None, help="initial slider time, s (default: the end)")
+    p.add_argument("--follow", action="store_true",
+                   help="live mode: wait for the file, re-read it as it grows and show the newest samples")
+    p.add_argument("--png", metavar="OUT.png", help="write a static plot of one scenario and exit")
+    p.add_argument("--list", action="store_true", help="print the scenarios with their outcomes and exit")
+    p.add_argument("--exit-after", type=float, default=None, metavar="S", help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.png or args.list:
+            log = read_log(args.file)
+            for w in log.warnings:
+                print(f"viewer: warning: {w}", file=sys.stderr)
+            if args.list:
+                from .scene import scenario_label
+
+                for tr in log.ordered():
+                    print(scenario_label(tr))
+            if args.png:
+                from .plot import plot_scenario
+
+                idx = args.scenario if args.scenario is not None else log.ordered()[0].index
+                if idx not in log.scenarios:
+                    raise LogError(f"{args.file}: scenario {idx} is not in the log (it has "
+                                   f"{', '.join(map(str, sorted(log.scenarios)[:20]))}...)")
+                plot_scenario(log.scenarios[idx], args.png)
+                print(f"wrote {args.png}")
+            return 0
+        if not 0 <= args.port <= 65535:
+            raise LogError(f"--port {args.port} is invalid: must be in 0..65535")
+        from .app import serve
+
+        try:
+            viewer = serve(args.file, host=args.host, port=args.port, follow=args.follow, scenario=args.scenario,
+                           wait_for_file_s=60.0 if args.follow else 0.0, time_s=args.time)
+        except OSError as e:
+            raise LogError(f"cannot listen on {args.host}:{args.port} ({e.strerror or e})") from None
+        for w in viewer.log.warnings:
+            print(f"viewer: warning: {w}", file=sys.stderr)
+        print(f"viewer: {len(viewer.log.scenarios)} scenarios from {args.file}", flush=True)
+        print(f"viewer: serving on {viewer.url}  (Ctrl-C to stop)", flush=True)
+        try:
+            t0 = time.monotonic()
+            while args.exit_after is None or time.monotonic() - t0 < args.exit_after:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            viewer.stop()
+        return 0
+    except LogError as e:
+        print(f"viewer: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
