@@ -235,35 +235,42 @@ class RemoteSim:
             return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env)
 
     def _wait_info(self, wait_s):
+        """Wait for the simulator's info file; (info, pid). While the simulator is still busy
+        with another live client, wait for it to become free, up to the same deadline."""
         s = self._session
         deadline = time.monotonic() + wait_s
         while True:
             info = C.read_info(self.fifo_dir)
+            busy = stale = None
             if info is not None and "pid" in info:
                 pid = int(info["pid"])
-                if s.popen is None or pid == s.popen.pid:
+                other = int(info.get("client_pid", "0") or 0)
+                if not C.pid_alive(pid):
+                    stale = pid             # left by a crash; a starting server will replace it
+                elif other and C.pid_alive(other):
+                    busy = other
+                elif s.popen is None or pid == s.popen.pid:
                     return info, pid
             if s.popen is not None and s.popen.poll() is not None:
                 raise P.PeerDied(f"the simulator server exited during start-up ({s.peer.describe()})")
             if time.monotonic() >= deadline:
+                if stale:
+                    raise P.IPCError(f"stale FIFO directory {self.fifo_dir}: the simulator (pid {stale}) "
+                                     f"recorded in {P.INFO} is not running; starting a server on it "
+                                     f"(python -m fe3lite.serve --fifo-dir {self.fifo_dir}) recovers it")
+                if busy:
+                    raise P.IPCError(f"the simulator on {self.fifo_dir} (pid {pid}) is serving client pid "
+                                     f"{busy}; one simulator serves one agent at a time")
                 if s.popen is not None:
                     raise P.PeerTimeout(f"the simulator server did not start within {wait_s:g} s")
                 raise P.IPCError(f"no simulator is serving {self.fifo_dir}: {P.INFO} did not appear within "
                                  f"{wait_s:g} s (start one with: python -m fe3lite.serve --fifo-dir "
                                  f"{self.fifo_dir})")
-            time.sleep(0.01)
+            time.sleep(0.005)
 
     def _connect(self, wait_s, cuda_open):
         s = self._session
         info, pid = self._wait_info(wait_s)
-        if not C.pid_alive(pid):
-            raise P.IPCError(f"stale FIFO directory {self.fifo_dir}: the simulator (pid {pid}) recorded in "
-                             f"{P.INFO} is not running; starting a server on it (python -m fe3lite.serve "
-                             f"--fifo-dir {self.fifo_dir}) recovers it")
-        other = int(info.get("client_pid", "0") or 0)
-        if other and other != os.getpid() and C.pid_alive(other):
-            raise P.IPCError(f"the simulator on {self.fifo_dir} (pid {pid}) already serves client pid {other}; "
-                             "one simulator serves one agent")
         s.peer.pid = pid
         deadline = time.monotonic() + self.timeout_s
         wfd = C.open_write(os.path.join(self.fifo_dir, P.TO_SIM), deadline, s.peer)
@@ -278,10 +285,10 @@ class RemoteSim:
         s.seq = 1
         s.chan.send(P.encode(T.HELLO, s.seq, body=P.encode_fields(hello)), self.timeout_s)
         reply = s.chan.recv(self.timeout_s, what="HELLO")
+        if reply.type == T.REFUSE:      # REFUSE reads the same in every protocol version
+            raise P.HandshakeRefused(f"the simulator refused the handshake: {reply.text()}")
         if reply.version != P.VERSION:
             self._refuse(P.version_refusal(reply.version, "server", "client"))
-        if reply.type == T.REFUSE:
-            raise P.HandshakeRefused(f"the simulator refused the handshake: {reply.text()}")
         if reply.type != T.WELCOME or reply.seq != s.seq:
             raise P.ProtocolError(f"expected WELCOME #{s.seq}, got {reply.name} #{reply.seq}")
         fields = P.parse_fields(reply.body)

@@ -100,7 +100,8 @@ class Message:
         return self.body.decode("utf-8", errors="replace")
 
 
-def encode(msg_type: int, seq: int, arg: int = 0, body: bytes = b"", version: int = VERSION) -> bytes:
+def encode(msg_type: int, seq: int, arg: int = 0, body: bytes = b"", version: int | None = None) -> bytes:
+    version = VERSION if version is None else version
     if len(body) > MAX_BODY:
         raise ProtocolError(f"message body of {len(body)} bytes exceeds the limit of {MAX_BODY}")
     return HEADER.pack(MAGIC, version, msg_type, seq & 0xFFFFFFFF, arg & 0xFFFFFFFF, len(body)) + body

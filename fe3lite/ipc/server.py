@@ -140,8 +140,6 @@ class Server:
         self.sim = None
         for k in ("shm_name", "client_pid"):
             self._info.pop(k, None)
-        if self._listening and not self._cleaned:
-            C.write_info(self.fifo_dir, self._info)
 
     def _on_signal(self, signum, frame):
         self._log(f"received {signal.Signals(signum).name}; cleaning up and exiting")
@@ -179,7 +177,6 @@ class Server:
         os.mkfifo(os.path.join(self.fifo_dir, P.TO_SIM), 0o600)
         os.mkfifo(os.path.join(self.fifo_dir, P.TO_AGENT), 0o600)
         self._info = {"pid": os.getpid(), "protocol": P.VERSION, "device": self._device_text()}
-        C.write_info(self.fifo_dir, self._info)
 
     def _device_text(self) -> str:
         return "cpu" if self.device.type == "cpu" else f"cuda:{self.device.index}"
@@ -189,6 +186,8 @@ class Server:
         parent = C.Peer("parent process", pid=self.parent_pid)
         if self._rfd is None:           # a fresh read end: no hang-up left over from the last writer
             self._rfd = C.open_read(os.path.join(self.fifo_dir, P.TO_SIM))
+        # only now, with a reader on to_sim, do clients see this server as free
+        C.write_info(self.fifo_dir, self._info)
         deadline = None if self.accept_timeout_s is None else time.monotonic() + self.accept_timeout_s
         while True:
             chan = C.Channel(self._rfd, None, parent)
