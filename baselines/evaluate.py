@@ -13,7 +13,8 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 | ``nmac_count`` / ``truncated_count`` | NMAC while connected / episode hit the time limit |
 | ``los_after_count`` | resolved episodes whose fly-out came closer than the NMAC radius |
 | ``closest_min_m`` / ``closest_mean_m`` | closest ownship-intruder distance while connected |
-| ``tc_at_resolution_min_s`` / ``_mean_s`` | time to conflict when the episode resolved |
+| ``tc_before_resolution_min_s`` / ``_mean_s`` | time to conflict at the last decision before the resolution (memorandum Fig. 7) |
+| ``tc_at_resolution_min_s`` / ``_mean_s`` | time to conflict right after it (the look-ahead unless a conflict is still predicted on the current heading) |
 | ``delta_e_mean_kj`` / ``delta_e_p95_kj`` | dE_t over deconflicted scenarios: whole-flight energy (fly-out) minus the original route's energy |
 | ``delta_e_ratio_to_exhaustive`` | sum of dE_t / sum of exhaustive's dE_t over the scenarios both deconflict |
 | ``delta_e_excess_mean_kj`` | mean of (dE_t - exhaustive's dE_t) over the same scenarios |
@@ -47,7 +48,7 @@ from .common import FLYOUT_TOLERANCE_M
 
 METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_count", "truncated_count",
            "los_after_count", "nmac_after_count", "closest_min_m", "closest_mean_m", "tc_at_resolution_min_s",
-           "tc_at_resolution_mean_s", "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
+           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s", "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
            "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
            "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")
 
@@ -64,6 +65,7 @@ class Run:
     route_length_m: np.ndarray
     end_path_m: np.ndarray        # ownship path flown when the episode ended (NaN: no episode)
     end_dist_to_dest_m: np.ndarray  # ownship distance to its destination when the episode ended
+    tc_before_end_s: np.ndarray   # time to conflict at the last decision of the episode (before its step)
 
     @property
     def flyout_valid(self):
@@ -89,25 +91,31 @@ class Run:
 
 
 class _EpisodeEnd:
-    """rollout hook: the ownship's path and distance to destination when each episode ended."""
+    """rollout hook: when each episode ended, the ownship's path and distance to destination,
+    and the time to conflict at its last decision (what the resolver saw before resolving)."""
 
     def __init__(self, sim):
-        self.sim = sim
-        self.path, self.dist = [], []
+        self.path, self.dist, self.tc = [], [], []
         self._path = torch.full((sim.batch_size,), math.nan, dtype=torch.float32, device=sim.device)
         self._dist = torch.full_like(self._path, math.nan)
+        self._tc = torch.full_like(self._path, math.nan)
+        self._tc_prev = torch.full_like(self._path, math.nan)
 
     def __call__(self, kind, sim, rows):
         if kind == "reset":
-            self._path.fill_(math.nan)
-            self._dist.fill_(math.nan)
+            for t in (self._path, self._dist, self._tc):
+                t.fill_(math.nan)
+            self._tc_prev = sim.state[:, S.time_to_conflict_s].clone()
         elif kind == "step":
             ended = sim.flags[:, F.phase] == Phase.ENDED
             self._path = torch.where(ended, sim.state[:, S.own_path_m], self._path)
             self._dist = torch.where(ended, sim.state[:, S.dist_to_dest_m], self._dist)
+            self._tc = torch.where(ended & self._tc.isnan(), self._tc_prev, self._tc)
+            self._tc_prev = torch.where(sim.connected, sim.state[:, S.time_to_conflict_s], self._tc_prev)
         elif kind == "end":
             self.path.append(self._path[:rows].double().cpu().numpy())
             self.dist.append(self._dist[:rows].double().cpu().numpy())
+            self.tc.append(self._tc[:rows].double().cpu().numpy())
 
 
 def run(resolver, evalset, *, batch_size: int = 10_000, device=None) -> Run:
@@ -123,7 +131,8 @@ def run(resolver, evalset, *, batch_size: int = 10_000, device=None) -> Run:
     sc = evalset.scenarios
     length = np.hypot(sc.column("own_xd") - sc.column("own_x0"), sc.column("own_yd") - sc.column("own_y0"))
     return Run(getattr(resolver, "name", type(resolver).__name__), evalset.name, out, wall,
-               sc.labels["relative_heading_deg"].copy(), length, np.concatenate(hook.path), np.concatenate(hook.dist))
+               sc.labels["relative_heading_deg"].copy(), length, np.concatenate(hook.path), np.concatenate(hook.dist),
+               np.concatenate(hook.tc))
 
 
 def _stat(x, fn):
@@ -151,6 +160,8 @@ def summarize(r: Run, reference: Run | None = None) -> dict:
         "closest_mean_m": _stat(o["min_sep_connected_m"][c], np.mean),
         "tc_at_resolution_min_s": _stat(o["end_tc_s"][resolved], np.min),
         "tc_at_resolution_mean_s": _stat(o["end_tc_s"][resolved], np.mean),
+        "tc_before_resolution_min_s": _stat(r.tc_before_end_s[resolved], np.min),
+        "tc_before_resolution_mean_s": _stat(r.tc_before_end_s[resolved], np.mean),
         "delta_e_mean_kj": _stat(de[ok], np.mean) / 1000.0,
         "delta_e_p95_kj": _stat(de[ok], lambda x: np.percentile(x, 95)) / 1000.0,
         "delta_e_estimate_mean_kj": _stat(o["extra_energy_j"][ok], np.mean) / 1000.0,
