@@ -121,6 +121,10 @@ def main(argv=None) -> int:
     except fe3lite.ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.command == "live" and not 0 <= args.scenario_index < len(scen):
+        print(f"error: --scenario-index {args.scenario_index} is out of range: the set has {len(scen)} scenarios "
+              f"(0..{len(scen) - 1})", file=sys.stderr)
+        return 2
     fe3lite.runtime.init(args.arch)
     cfg = fe3lite.SimConfig()
     policy = make_policy(args, cfg)
@@ -139,10 +143,6 @@ def main(argv=None) -> int:
         return 0
 
     # live: one scenario, paced, every event flushed so that a follower sees it at once
-    if not 0 <= args.scenario_index < len(scen):
-        print(f"error: --scenario-index {args.scenario_index} is out of range: the set has {len(scen)} scenarios "
-              f"(0..{len(scen) - 1})", file=sys.stderr)
-        return 2
     one = scen.select([args.scenario_index])
     meta["scenario_index_in_set"] = args.scenario_index
     viewer = None
