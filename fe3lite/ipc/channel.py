@@ -63,11 +63,14 @@ class Peer:
         return self.pid is None or pid_alive(self.pid)
 
     def describe(self) -> str:
-        s = f"{self.role} pid {self.pid}"
-        if self.popen is not None and self.popen.returncode is not None:
-            rc = self.popen.returncode
-            s += f" (exit status {rc}" + (f", killed by signal {-rc})" if rc < 0 else ")")
-        return s
+        return f"{self.role} pid {self.pid}"
+
+    def exit_text(self) -> str:
+        """How a process we spawned ended ('' if unknown or still running)."""
+        rc = None if self.popen is None else self.popen.returncode
+        if rc is None:
+            return ""
+        return f"killed by signal {-rc}" if rc < 0 else f"exit status {rc}"
 
 
 # --------------------------------------------------------------------- channel -------

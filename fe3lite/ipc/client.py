@@ -121,7 +121,10 @@ class _Session:
             except subprocess.TimeoutExpired:
                 pass
         tail = self.log_tail()
-        msg = str(err) + (f"\n--- simulator server log (tail) ---\n{tail}" if tail else "")
+        ended = self.peer.exit_text()
+        msg = (str(err) + (f"; the server process was {ended}" if ended.startswith("killed") else
+                           f"; the server process ended with {ended}" if ended else "")
+               + (f"\n--- simulator server log (tail) ---\n{tail}" if tail else ""))
         self.broken = msg
         self._release(peer_gone=not self.peer.alive())
         return type(err)(msg)
@@ -252,7 +255,7 @@ class RemoteSim:
                 elif s.popen is None or pid == s.popen.pid:
                     return info, pid
             if s.popen is not None and s.popen.poll() is not None:
-                raise P.PeerDied(f"the simulator server exited during start-up ({s.peer.describe()})")
+                raise P.PeerDied(f"the simulator server ({s.peer.describe()}) ended during start-up")
             if time.monotonic() >= deadline:
                 if stale:
                     raise P.IPCError(f"stale FIFO directory {self.fifo_dir}: the simulator (pid {stale}) "
