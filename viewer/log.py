@@ -128,16 +128,17 @@ def check_file(path) -> str:
 
 def read_log(path) -> TrackLog:
     """Read a trajectory log; raises LogError for anything that is not one."""
-    from mcap.records import Channel, Footer, Message, Metadata, Schema
+    from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
     path = check_file(path)
     size = os.path.getsize(path)
     schemas, channels, metadata, warnings = {}, {}, {}, []
     infos, outcomes, samples, events = {}, {}, {}, {}
-    complete, count, bad_json = False, 0, 0
+    complete, header_seen, cut, count, bad_json = False, False, None, 0, 0
     with open(path, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, record_size_limit=max(size, 1024))
+        # a record longer than the whole file can only be a cut-off one: stop there, allocate nothing
+        reader = StreamReader(f, skip_magic=False, record_size_limit=max(size, 4096))
         try:
             for rec in reader.records:
                 if isinstance(rec, Message):
@@ -176,11 +177,14 @@ def read_log(path) -> TrackLog:
                     schemas[rec.id] = rec
                 elif isinstance(rec, Metadata):
                     metadata[rec.name] = _decode_meta(rec.metadata)
+                elif isinstance(rec, Header):
+                    header_seen = True
                 elif isinstance(rec, Footer):
                     complete = True
         except Exception as e:  # noqa: BLE001 - the mcap reader raises many types on a cut-off or corrupt file
-            if not channels and not metadata:
+            if not header_seen:
                 raise LogError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
+            cut = e
             warnings.append(f"the file ends early or is damaged after {count} messages ({type(e).__name__}); "
                             "showing what was written before (was the run killed?)")
     if not complete and not warnings:
@@ -191,10 +195,12 @@ def read_log(path) -> TrackLog:
     if run is not None and run.get("format") != FORMAT:
         raise LogError(f"{path}: metadata format is {run.get('format')!r}, expected {FORMAT!r}")
     if not infos:
-        if run is None and not any(c.topic == "/run/scenarios" for c in channels.values()):
-            raise LogError(f"{path}: an MCAP file, but not an fe3lite trajectory log (no /run/scenarios channel)")
-        raise LogError(f"{path}: the log contains no complete scenario yet (the run stopped before its first "
-                       "chunk was written)")
+        if cut is not None or not complete:
+            raise LogError(f"{path}: the log ends before its first complete scenario (the run stopped, or has not "
+                           "yet flushed, before its first chunk); no complete scenario to show")
+        if run is None:
+            raise LogError(f"{path}: an MCAP file, but not an fe3lite trajectory log (no /run/scenarios messages)")
+        raise LogError(f"{path}: an fe3lite trajectory log with no scenarios in it")
     scenarios = {}
     for sid in sorted(infos):
         scenarios[sid] = _track(sid, infos[sid], samples.get(sid, []), events.get(sid, []), outcomes.get(sid))
