@@ -178,28 +178,33 @@ def _direct_command(p, h, dest, w, airspeed):
 
 
 @ti.func
-def _fly_vehicle(p, h, cmd, dest, direct, airspeed, w, dt, cos_max, sin_max, turn_angle):
-    """One substep of one vehicle: turn towards cmd within the rate limit, move; when flying
-    direct, detect arrival (destination within this substep's travel, or already passed).
-    Returns (p, h, turned angle (only if turn_angle), distance flown, fraction of the substep
-    flown, arrived)."""
+def _turn(h, cmd, cos_max, sin_max, turn_angle):
+    """Turn heading h towards cmd within the substep's rate limit.
+    Returns (h', turned angle (only if turn_angle), whether the rate limit bound)."""
     h, dot, cross, limited = rotate_toward(h, cmd, cos_max, sin_max)
     turned = 0.0
     if turn_angle:                          # only the turn-load power model needs the angle
         turned = ti.atan2(ti.abs(cross), dot)
         if limited:
             turned = ti.atan2(sin_max, cos_max)
-    step = (airspeed * h + w) * dt
+    return h, turned, limited
+
+
+@ti.func
+def _move(p, step, step2, dest, direct):
+    """Move by one substep's displacement (step, step2 = |step|^2); when flying direct, detect
+    arrival (destination within this substep's travel, or already passed).
+    Returns (p, fraction of the substep flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
-    if direct and (d.dot(d) <= step.dot(step) or d.dot(step) <= 0.0):
-        frac = ti.min(ti.sqrt(d.dot(d) / step.dot(step)), 1.0)
+    if direct and (d.dot(d) <= step2 or d.dot(step) <= 0.0):
+        frac = ti.min(ti.sqrt(d.dot(d) / step2), 1.0)
         p = dest
         arrived = 1
     else:
         p = p + step
-    return p, h, turned, ti.sqrt(step.dot(step)) * frac, frac, arrived
+    return p, frac, arrived
 
 
 @ti.func
@@ -225,29 +230,47 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     own_arr = flags[i, F.own_arrived]
     intr_arr = flags[i, F.intr_arrived]
     n = flags[i, F.substeps]
-    # guidance runs at the decision rate: direct-to commands are aimed once per decision step;
-    # the intruder holds its route heading (set at reset), so its command is its heading
+    # guidance runs at the decision rate: direct-to commands are aimed once per decision step.
+    # The intruder holds its route heading (set at reset) and the ownship holds its command once
+    # it has turned onto it (h == cmd exactly from then on), so those substep displacements are
+    # computed once per decision step.
     if own_direct:
         cmd_own = _direct_command(po, ho, dest_o, w, va_o)
+    step_i = (va_i * hi + w) * dt
+    step_i2 = step_i.dot(step_i)
+    step_c = (va_o * cmd_own + w) * dt
+    step_c2 = step_c.dot(step_c)
+    len_c = ti.sqrt(step_c2)
+    on_cmd = False
     energy = 0.0
     path = 0.0
     nmac = 0
     min_r2 = INF
     for _ in range(n_sub):
         if own_arr == 0:
-            po, ho, turned, flown, frac, arr = _fly_vehicle(po, ho, cmd_own, dest_o, own_direct, va_o, w, dt, cmax, smax,
-                                                       turn_load)
+            step = step_c
+            step2 = step_c2
+            flown = len_c
+            turned = 0.0
+            if not on_cmd:
+                ho, turned, limited = _turn(ho, cmd_own, cmax, smax, turn_load)
+                if limited:
+                    step = (va_o * ho + w) * dt
+                    step2 = step.dot(step)
+                    flown = ti.sqrt(step2)
+                else:
+                    on_cmd = True
+            po, frac, arr = _move(po, step, step2, dest_o, own_direct)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
             energy += pw * dt * frac
-            path += flown
+            path += flown * frac
             if arr != 0:
                 own_arr = 1
                 state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
         if intr_arr == 0:
-            pi, hi, _t, _d, _f, arr_i = _fly_vehicle(pi, hi, hi, dest_i, True, va_i, w, dt, cmax, smax, False)
-            intr_arr = arr_i
+            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True)
         n += 1
         if intr_arr == 0:
             r = pi - po
@@ -265,8 +288,6 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     state[i, S.own_hy] = ho[1]
     state[i, S.intr_x] = pi[0]
     state[i, S.intr_y] = pi[1]
-    state[i, S.intr_hx] = hi[0]
-    state[i, S.intr_hy] = hi[1]
     flags[i, F.own_arrived] = own_arr
     flags[i, F.intr_arrived] = intr_arr
     flags[i, F.substeps] = n

@@ -162,26 +162,31 @@ def _direct_command(p, h, dest, w, airspeed):
     return c
 
 
-def _fly_vehicle(p, h, cmd, dest, direct, airspeed, w, dt, cos_max, sin_max, turn_angle):
-    """One substep of one vehicle (see the kernel): returns (p, h, turned angle, distance flown,
-    fraction of the substep flown, arrived)."""
+def _turn(h, cmd, cos_max, sin_max, turn_angle):
+    """Turn heading h towards cmd within the substep's rate limit.
+    Returns (h', turned angle (only if turn_angle), whether the rate limit bound)."""
     h, dot, cross, limited = rotate_toward(h, cmd, cos_max, sin_max)
     turned = 0.0
     if turn_angle:
         turned = math.atan2(abs(cross), dot)
         if limited:
             turned = math.atan2(sin_max, cos_max)
-    step = (airspeed * h + w) * dt
+    return h, turned, limited
+
+
+def _move(p, step, step2, dest, direct):
+    """Move by one substep's displacement; when flying direct, detect arrival (destination
+    within this substep's travel, or already passed). Returns (p, fraction flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
-    if direct and (d.dot(d) <= step.dot(step) or d.dot(step) <= 0.0):
-        frac = min(math.sqrt(d.dot(d) / step.dot(step)), 1.0)
+    if direct and (d.dot(d) <= step2 or d.dot(step) <= 0.0):
+        frac = min(math.sqrt(d.dot(d) / step2), 1.0)
         p = dest
         arrived = 1
     else:
         p = p + step
-    return p, h, turned, math.sqrt(step.dot(step)) * frac, frac, arrived
+    return p, frac, arrived
 
 
 def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
@@ -207,29 +212,42 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
     own_arr = int(fl[F.own_arrived])
     intr_arr = int(fl[F.intr_arrived])
     n = int(fl[F.substeps])
-    # guidance at the decision rate: the direct-to command is aimed once per decision step;
-    # the intruder holds its route heading, so its command is its heading
+    # guidance at the decision rate: the direct-to command is aimed once per decision step; the
+    # intruder holds its route heading and the ownship its command once it has turned onto it
     if own_direct:
         cmd_own = _direct_command(po, ho, dest_o, w, va_o)
+    step_i = (va_i * hi + w) * dt
+    step_i2 = step_i.dot(step_i)
+    step_c = (va_o * cmd_own + w) * dt
+    step_c2 = step_c.dot(step_c)
+    len_c = math.sqrt(step_c2)
+    on_cmd = False
     energy = 0.0
     path = 0.0
     nmac = 0
     min_r2 = INF
     for _ in range(n_sub):
         if own_arr == 0:
-            po, ho, turned, flown, frac, arr = _fly_vehicle(po, ho, cmd_own, dest_o, own_direct, va_o, w, dt,
-                                                           cmax, smax, turn_load)
+            step, step2, flown, turned = step_c, step_c2, len_c, 0.0
+            if not on_cmd:
+                ho, turned, limited = _turn(ho, cmd_own, cmax, smax, turn_load)
+                if limited:
+                    step = (va_o * ho + w) * dt
+                    step2 = step.dot(step)
+                    flown = math.sqrt(step2)
+                else:
+                    on_cmd = True
+            po, frac, arr = _move(po, step, step2, dest_o, own_direct)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
             energy += pw * dt * frac
-            path += flown
+            path += flown * frac
             if arr != 0:
                 own_arr = 1
                 st[S.arrival_time_s] = (n + frac) * dt
         if intr_arr == 0:
-            pi, hi, _t, _d, _f, arr_i = _fly_vehicle(pi, hi, hi, dest_i, True, va_i, w, dt, cmax, smax, False)
-            intr_arr = arr_i
+            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True)
         n += 1
         if intr_arr == 0:
             r = pi - po
@@ -244,7 +262,6 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
     st[S.own_x], st[S.own_y] = po
     st[S.own_hx], st[S.own_hy] = ho
     st[S.intr_x], st[S.intr_y] = pi
-    st[S.intr_hx], st[S.intr_hy] = hi
     fl[F.own_arrived] = own_arr
     fl[F.intr_arrived] = intr_arr
     fl[F.substeps] = n
