@@ -1,0 +1,155 @@
+"""Simulator throughput: connected decision steps per second, against the NumPy twin.
+
+Each timed step is what a training loop does: one full decision step (``decision_dt_s`` with
+the default substeps) of every row with random actions, then a masked reset of the rows whose
+episode ended (their approach flight to the next detection runs inside the timed loop too).
+Only real decisions are counted: the sum of the ``decisions_total`` flag column, which the
+step kernel increments for connected rows only. The float64 NumPy twin
+(``fe3lite.reference``) does the same kind of work on a few rows as the in-run baseline.
+
+    uv run python experiments/bench_sim.py                      # B = 256 ... 262144
+    uv run python experiments/bench_sim.py --sizes 4096,65536 --repeats 7 --steps 40
+
+Prints a table, then one JSON line with the machine, backend, versions and the numbers.
+"""
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import fe3lite
+from fe3lite.layout import F, Phase
+from fe3lite.reference import ReferenceSim
+
+
+def sync(backend):
+    if backend == "cuda":
+        import taichi as ti
+
+        ti.sync()
+        torch.cuda.synchronize()
+
+
+def decisions(flags):
+    return int(flags[:, F.decisions_total].sum())
+
+
+def staggered_start(sim, src, actions, stagger):
+    """Start the rows' first episodes spread over ``stagger`` warm-up steps, auto-resetting
+    episodes that end meanwhile: the timed loop then sees episodes of every age and a steady
+    trickle of resets, as a training loop does, instead of a whole batch born together.
+    Works on a Simulator and on the NumPy twin alike (host round-trips are fine here)."""
+    start = (np.arange(sim.batch_size) * stagger) // sim.batch_size
+    kernel = isinstance(sim, fe3lite.Simulator)
+    for j in range(stagger):
+        phase = sim.flags[:, F.phase].cpu().numpy() if kernel else sim.flags[:, F.phase]
+        mask = (start == j) | (phase == Phase.ENDED) | (phase == Phase.NO_CONFLICT)
+        sim.reset(src, torch.from_numpy(mask).to(sim.device) if kernel else mask)
+        sim.step(actions[j % len(actions)])
+
+
+def bench_kernels(batch, steps, repeats, stagger, seed, backend):
+    sim = fe3lite.Simulator(batch)
+    src = fe3lite.generate("paper", batch, seed=seed).tensor(sim.device)
+    g = torch.Generator(device=sim.device).manual_seed(seed)
+    actions = [torch.randint(0, sim.n_actions, (batch,), generator=g, device=sim.device) for _ in range(16)]
+    staggered_start(sim, src, actions, stagger)
+
+    def run(n):
+        for k in range(n):
+            sim.step(actions[k % len(actions)], check=False)
+            sim.reset(src, sim.flags[:, F.phase] != Phase.CONNECTED, check=False)
+
+    run(3)                                   # compile and warm the caches
+    sync(backend)
+    rates, seconds, cpu_ns = [], [], []
+    for _ in range(repeats):
+        d0 = decisions(sim.flags)
+        sync(backend)
+        t0, c0 = time.perf_counter(), time.process_time()
+        run(steps)
+        sync(backend)
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = decisions(sim.flags) - d0
+        rates.append(n / dt)
+        seconds.append(dt / steps)
+        cpu_ns.append(1e9 * cpu / n)
+    return {"batch": batch, "decisions_per_s_median": statistics.median(rates),
+            "decisions_per_s": [round(r) for r in rates], "ms_per_step_median": 1e3 * statistics.median(seconds),
+            "cpu_ns_per_decision_median": statistics.median(cpu_ns),
+            "connected_fraction": float(sim.connected.float().mean())}
+
+
+def bench_twin(rows, steps, stagger, seed):
+    twin = ReferenceSim(rows)
+    table = fe3lite.generate("paper", rows, seed=seed).table
+    rng = np.random.default_rng(seed)
+    actions = [rng.integers(0, twin.n_actions, rows) for _ in range(16)]
+    staggered_start(twin, table, actions, stagger)
+    d0 = decisions(twin.flags)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for k in range(steps):
+        twin.step(actions[k % 16])
+        twin.reset(table, ~twin.connected)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = decisions(twin.flags) - d0
+    return {"rows": rows, "steps": steps, "decisions": n, "seconds": dt, "decisions_per_s": n / dt,
+            "cpu_ns_per_decision": 1e9 * cpu / n}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="256,4096,65536,262144", help="comma-separated batch sizes")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per size (the median is quoted)")
+    ap.add_argument("--steps", type=int, default=20, help="decision steps per timed repeat")
+    ap.add_argument("--stagger", type=int, default=120,
+                    help="warm-up steps over which the rows' first episodes start (episode ages spread)")
+    ap.add_argument("--twin-rows", type=int, default=8, help="rows of the NumPy twin baseline")
+    ap.add_argument("--twin-steps", type=int, default=40, help="decision steps of the NumPy twin baseline")
+    ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    if not sizes or min(sizes) < 1 or args.repeats < 1 or args.steps < 1 or args.twin_steps < 1 or args.stagger < 1:
+        ap.error("--sizes must list positive ints; --repeats, --steps and --twin-steps, --stagger must be >= 1")
+    rt = fe3lite.runtime.init(args.arch)
+    cfg = fe3lite.SimConfig()
+
+    twin = bench_twin(args.twin_rows, args.twin_steps, args.stagger, args.seed)
+    results = [bench_kernels(b, args.steps, args.repeats, args.stagger, args.seed, rt.backend) for b in sizes]
+    for r in results:
+        r["ratio_vs_twin"] = r["decisions_per_s_median"] / twin["decisions_per_s"]
+        r["cpu_ratio_vs_twin"] = twin["cpu_ns_per_decision"] / r["cpu_ns_per_decision_median"]
+
+    print(f"fe3lite simulator, {rt.backend} backend ({rt.cpu_threads} CPU threads), decision step "
+          f"{cfg.decision_dt_s:g} s = {cfg.n_substeps} substeps, random actions, masked auto-reset")
+    print(f"| {'B':>7} | {'decisions/s, median':>19} | {'min .. max':>19} | {'ms/step':>8} | "
+          f"{'CPU ns/decision':>15} | {'x twin (wall)':>13} | {'x twin (CPU)':>12} |")
+    print(f"|{'-' * 9}|{'-' * 21}|{'-' * 21}|{'-' * 10}|{'-' * 17}|{'-' * 15}|{'-' * 14}|")
+    for r in results:
+        lo, hi = min(r["decisions_per_s"]), max(r["decisions_per_s"])
+        print(f"| {r['batch']:>7} | {r['decisions_per_s_median'] / 1e6:>17.2f} M | "
+              f"{lo / 1e6:>7.2f} .. {hi / 1e6:>6.2f} M | {r['ms_per_step_median']:>8.3f} | "
+              f"{r['cpu_ns_per_decision_median']:>15.0f} | {r['ratio_vs_twin']:>13.0f} | "
+              f"{r['cpu_ratio_vs_twin']:>12.0f} |")
+    print(f"NumPy twin (float64, {twin['rows']} rows x {twin['steps']} steps, {twin['decisions']} decisions): "
+          f"{twin['decisions_per_s']:.0f} decisions/s, {twin['cpu_ns_per_decision'] / 1e3:.0f} CPU us/decision")
+    if rt.backend == "cpu":
+        print("CPU ns/decision is the process's CPU time (all threads) per decision: on a machine whose cores "
+              f"are free, the wall rate approaches {rt.cpu_threads} threads x 1e9 / (CPU ns/decision).")
+    record = {
+        "bench": "sim_decision_steps", "machine": fe3lite.runtime.machine(), "backend": rt.backend,
+        "cpu_threads": rt.cpu_threads, "versions": fe3lite.runtime.versions(),
+        "settings": {"repeats": args.repeats, "steps": args.steps, "decision_dt_s": cfg.decision_dt_s,
+                     "n_substeps": cfg.n_substeps, "seed": args.seed},
+        "results": results, "twin": twin,
+    }
+    print(json.dumps(record))
+
+
+if __name__ == "__main__":
+    main()
