@@ -37,6 +37,8 @@ from .env import Fe3liteEnv, outcome_arrays
 from .learner import FusedLearner, TorchRLLearner, make_actor
 from .policy import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, GreedyPolicy, atomic_torch_save, build_qnet, read_checkpoint
 
+REPLAY_KEYS = ("observation", "action", "scenario", ("next", "observation"), ("next", "reward"),
+               ("next", "terminated"), ("next", "truncated"), ("next", "done"))
 SET_METRICS = ("deconflicted_pct", "closest_connected_min_m", "closest_connected_mean_m", "tc_at_resolution_min_s",
                "tc_at_resolution_mean_s", "total_energy_kj", "extra_energy_mean_kj", "nmac_count", "truncated_count",
                "never_detected", "decisions_mean")
@@ -128,7 +130,8 @@ class Trainer:
         for data in self.collector:
             t1 = time.perf_counter()
             data = data.reshape(-1)
-            batch = data[data["next", "valid"]]
+            # keep what the update reads (and the scenario index); drop the actor's Q-value outputs
+            batch = data.select(*REPLAY_KEYS)[data["next", "valid"]]
             n = batch.numel()
             if n:
                 self.replay.extend(batch)
