@@ -14,6 +14,7 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 | ``los_after_count`` | resolved episodes whose fly-out came closer than the NMAC radius |
 | ``closest_min_m`` / ``closest_mean_m`` | closest ownship-intruder distance while connected |
 | ``tc_before_resolution_min_s`` / ``_mean_s`` | time to conflict at the last decision before the resolution (memorandum Fig. 7) |
+| ``late_resolution_count`` | resolutions whose last decision saw t_c < 60 s (the memorandum's lambda_1, Eq. 5) |
 | ``tc_at_resolution_min_s`` / ``_mean_s`` | time to conflict right after it (the look-ahead unless a conflict is still predicted on the current heading) |
 | ``delta_e_mean_kj`` / ``delta_e_p95_kj`` | dE_t over deconflicted scenarios: whole-flight energy (fly-out) minus the original route's energy |
 | ``delta_e_ratio_to_exhaustive`` | sum of dE_t / sum of exhaustive's dE_t over the scenarios both deconflict |
@@ -46,9 +47,12 @@ from fe3lite.sim import Simulator
 
 from .common import FLYOUT_TOLERANCE_M
 
+LATE_THRESHOLD_S = 60.0    # memorandum Eq. 5: a resolution with t_c below this is late
+
 METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_count", "truncated_count",
            "los_after_count", "nmac_after_count", "closest_min_m", "closest_mean_m", "tc_at_resolution_min_s",
-           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s", "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
+           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s", "late_resolution_count",
+           "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
            "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
            "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")
 
@@ -162,6 +166,7 @@ def summarize(r: Run, reference: Run | None = None) -> dict:
         "tc_at_resolution_mean_s": _stat(o["end_tc_s"][resolved], np.mean),
         "tc_before_resolution_min_s": _stat(r.tc_before_end_s[resolved], np.min),
         "tc_before_resolution_mean_s": _stat(r.tc_before_end_s[resolved], np.mean),
+        "late_resolution_count": int((resolved & (r.tc_before_end_s < LATE_THRESHOLD_S)).sum()),
         "delta_e_mean_kj": _stat(de[ok], np.mean) / 1000.0,
         "delta_e_p95_kj": _stat(de[ok], lambda x: np.percentile(x, 95)) / 1000.0,
         "delta_e_estimate_mean_kj": _stat(o["extra_energy_j"][ok], np.mean) / 1000.0,

@@ -45,6 +45,7 @@ COLUMNS = (
     ("closest_mean_m", "closest mean (m)", "{:.1f}"),
     ("tc_before_resolution_min_s", "t_c before res. min (s)", "{:.1f}"),
     ("tc_before_resolution_mean_s", "t_c before res. mean (s)", "{:.1f}"),
+    ("late_resolution_count", "late (t_c < 60 s)", "{:.0f}"),
     ("delta_e_mean_kj", "ΔE_t mean (kJ)", "{:.3f}"),
     ("delta_e_p95_kj", "ΔE_t p95 (kJ)", "{:.3f}"),
     ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.2f}"),

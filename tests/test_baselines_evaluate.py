@@ -27,7 +27,7 @@ def test_summary_numbers():
     # 4 scenarios: ok, ok but its fly-out skipped 3 km (invalid), NMAC, resolved but LoS after
     r = _run(resolved=[1, 1, 0, 1], nmac=[0, 0, 1, 0], los_after=[0, 0, 0, 1],
              own_energy=[40_100, 39_000, 40_000, 40_300], own_path=[8020, 7000, 8000, 8060],
-             end_path=[4000, 4000, 4000, 4000], end_dist=[4020, 6000, 4000, 4060], tc_before=[180, 120, 0, 90],
+             end_path=[4000, 4000, 4000, 4000], end_dist=[4020, 6000, 4000, 4060], tc_before=[180, 120, 0, 45],
              steps=[10, 20, 30, 40])
     np.testing.assert_array_equal(r.flyout_valid, [True, False, True, True])
     m = evaluate.summarize(r)
@@ -36,7 +36,8 @@ def test_summary_numbers():
     assert m["delta_e_mean_kj"] == pytest.approx(0.1)              # only scenario 0 is valid and deconflicted
     assert m["path_extension_mean_m"] == pytest.approx(20.0)
     assert m["closest_min_m"] == 150.0 and m["closest_mean_m"] == 262.5
-    assert m["tc_before_resolution_min_s"] == 90.0 and m["tc_before_resolution_mean_s"] == 130.0
+    assert m["tc_before_resolution_min_s"] == 45.0 and m["tc_before_resolution_mean_s"] == 115.0
+    assert m["late_resolution_count"] == 1                         # the one resolved at t_c = 45 s
     assert m["decisions_mean"] == 25.0 and m["wall_s"] == 1.5
     assert math.isnan(m["delta_e_ratio_to_exhaustive"])
 
