@@ -102,6 +102,8 @@ class Trainer:
             self.learner = TorchRLLearner(self.actor, self.replay, **kw)
         self.val_sim = fe3lite.Simulator(cfg.val_scenarios, cfg.sim, device=self.device)
         self.history = []
+        self.best = None
+        self._best_pending = False
         self.epoch = 0
         self.transitions = 0
         self.updates = 0
@@ -180,6 +182,7 @@ class Trainer:
                 "time/updates_per_s": (steps * cfg.updates_per_step) / max(t_learn, 1e-9),
             })
             self.history.append(row)
+            self._keep_best(val_m)
             for k, v in row.items():
                 if k != "epoch" and isinstance(v, (int, float)) and math.isfinite(v):
                     self.tb.add_scalar(k, v, self.epoch)
@@ -201,6 +204,9 @@ class Trainer:
         val = self.validate()
         final = metrics.set_metrics(val)
         final["epochs"] = self.epoch
+        if self.best is not None:
+            final["best_epoch"] = self.best["epoch"]
+            final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}
         write_json_atomic(self.out / "final.json", final)
         tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
         np.savez(self.out / "tracks_val0.npz", **tracks)
@@ -210,6 +216,19 @@ class Trainer:
         return final
 
     # ------------------------------------------------------------------ files ----
+    def _keep_best(self, val_m):
+        """checkpoints/best.pt: the epoch with the best validation (strict success, then least dE_t)."""
+        key = (val_m.get("deconflicted_strict_pct", val_m["deconflicted_pct"]), -val_m["extra_energy_mean_kj"])
+        if self.best is None or key > self.best["key"]:
+            self.best = {"key": key, "epoch": self.epoch}
+            self._best_pending = True
+
+    def _write_best(self, ck):
+        if getattr(self, "_best_pending", False):
+            atomic_torch_save({**ck, "progress": {**ck["progress"], "best": True}},
+                              self.out / "checkpoints" / "best.pt")
+            self._best_pending = False
+
     def _write_metrics(self):
         keys = list(self.history[0].keys())
         for r in self.history:
@@ -229,7 +248,9 @@ class Trainer:
                                                            "updates": self.updates},
         }
         atomic_torch_save(ck, self.out / "checkpoints" / f"epoch_{self.epoch:03d}.pt")
+        self._write_best(ck)
         ck.update({
+            "best": self.best,
             "learner": self.learner.state_dict(), "egreedy": self.egreedy.state_dict(),
             "replay": self.replay.state_dict(), "history": self.history,
             "rng": {"torch": torch.get_rng_state(),
@@ -250,6 +271,9 @@ class Trainer:
         if isinstance(self.learner, FusedLearner):
             self.learner._views = None
         self.history = list(ck["history"])
+        self.best = ck.get("best")
+        if self.best is not None:
+            self.best = {"key": tuple(self.best["key"]), "epoch": self.best["epoch"]}
         p = ck["progress"]
         self.epoch, self.transitions, self.updates = p["epoch"], p["transitions"], p["updates"]
         torch.set_rng_state(ck["rng"]["torch"].cpu())

@@ -31,7 +31,7 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
     assert _strip_times(resumed.history) == _strip_times(full.history)
     for a, b in zip(full.qnet.parameters(), resumed.qnet.parameters()):
         assert torch.equal(a, b)
-    for name in ("metrics.csv", "config.json", "final.json", "figures/fig5_deconflicted.png",
+    for name in ("metrics.csv", "config.json", "final.json", "figures/fig5_deconflicted.png", "checkpoints/best.pt",
                  "figures/fig9_tracks.png", "checkpoints/last.pt", "checkpoints/epoch_002.pt"):
         assert (tmp_path / "part" / name).is_file(), name
     # a finished run refuses to be overwritten, and resume refuses a different config
