@@ -27,8 +27,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sessions", type=int, default=1,
                     help="agent sessions to serve one after the other before exiting (0: until "
                     "SIGTERM/SIGINT); default %(default)s")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="after answering, watch for the next request this many microseconds before "
+                    "sleeping (default 0: block at once; spare cores only)")
     ap.add_argument("--cpu-threads", type=int, default=None, help="Taichi CPU threads (default: all cores)")
     args = ap.parse_args(argv)
+    if args.spin_us < 0:
+        ap.error(f"--spin-us={args.spin_us} is invalid: must be >= 0")
     if args.sessions < 0:
         ap.error(f"--sessions={args.sessions} is invalid: must be >= 0")
     for name in ("accept_timeout_s", "timeout_s"):
@@ -45,7 +50,7 @@ def main(argv=None) -> int:
         runtime.init(args.arch, cpu_threads=args.cpu_threads)
     return serve(args.fifo_dir, arch=args.arch, accept_timeout_s=args.accept_timeout_s,
                  parent_pid=args.parent_pid, remove_dir=args.remove_dir, timeout_s=args.timeout_s,
-                 sessions=args.sessions)
+                 sessions=args.sessions, spin_s=args.spin_us * 1e-6)
 
 
 if __name__ == "__main__":

@@ -95,10 +95,17 @@ def open_write(path: str, deadline: float, peer: Peer | None = None) -> int:
 
 
 class Channel:
-    """One endpoint of the protocol: reads ``rfd``, writes ``wfd``, watches ``peer``."""
+    """One endpoint of the protocol: reads ``rfd``, writes ``wfd``, watches ``peer``.
 
-    def __init__(self, rfd: int, wfd: int | None, peer: Peer):
+    spin_s: before sleeping in ``poll``, a reader checks the pipe without blocking for up to
+    this long. An answer that comes within the window is taken without the process going
+    idle, which matters on virtual machines, where waking an idle vCPU costs tens of
+    microseconds and slows the next Taichi launch (measured: ~2x for a 100 us launch).
+    """
+
+    def __init__(self, rfd: int, wfd: int | None, peer: Peer, spin_s: float = 0.0):
         self.rfd, self.wfd, self.peer = rfd, wfd, peer
+        self.spin_s = spin_s
         self._poll = select.poll()
         self._poll.register(rfd, select.POLLIN)
         self.bytes_sent = 0
@@ -139,8 +146,13 @@ class Channel:
 
     def _read_exact(self, n: int, deadline: float | None, timeout_s: float | None, what: str) -> bytes:
         chunks, have = [], 0
+        spin_until = time.perf_counter() + self.spin_s if self.spin_s > 0 else 0.0
         while have < n:
-            events = self._poll.poll(POLL_SLICE_S * 1000)
+            events = self._poll.poll(0)
+            while not events and time.perf_counter() < spin_until:
+                events = self._poll.poll(0)
+            if not events:
+                events = self._poll.poll(POLL_SLICE_S * 1000)
             if events:
                 try:
                     chunk = os.read(self.rfd, n - have)

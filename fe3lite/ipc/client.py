@@ -184,11 +184,14 @@ class RemoteSim:
     simulator may take over one request (a long fly-out included) before it counts as hung.
     start_timeout_s: how long a spawned server may take to start (imports, Taichi init).
     cuda_open: how to open a CUDA IPC block: "auto", "torch" or "raw" (driver API).
+    spin_s: watch the pipe this long without sleeping before blocking in poll (default 0: block
+    at once, as the memorandum's reads do; a few tens of microseconds can shave the wake-up of
+    an idle core off short requests on a machine with a core to spare).
     """
 
     def __init__(self, batch_size: int, config: SimConfig | None = None, *, device=None, fifo_dir=None,
                  timeout_s: float = 5.0, reply_timeout_s: float = 600.0, start_timeout_s: float = 120.0,
-                 cuda_open: str = "auto", server_args=(), python: str | None = None):
+                 cuda_open: str = "auto", spin_s: float = 0.0, server_args=(), python: str | None = None):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
         self.config = config if config is not None else SimConfig()
@@ -198,6 +201,8 @@ class RemoteSim:
                         ("start_timeout_s", start_timeout_s)):
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
                 raise ValueError(f"{name}={v!r} is invalid: must be a number > 0 (seconds)")
+        if not isinstance(spin_s, (int, float)) or isinstance(spin_s, bool) or not 0 <= spin_s <= 1:
+            raise ValueError(f"spin_s={spin_s!r} is invalid: must be a number in [0, 1] (seconds)")
         self.device = torch.device(device) if device is not None else _default_device()
         if self.device.type not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device} is invalid: must be 'cpu' or a 'cuda' device")
@@ -206,6 +211,7 @@ class RemoteSim:
         self.batch_size = batch_size
         self.n_actions = self.config.n_actions
         self.timeout_s = timeout_s
+        self.spin_s = spin_s
         popen, owned = None, fifo_dir is None
         if owned:
             fifo_dir = tempfile.mkdtemp(prefix="fe3lite-ipc-")
@@ -282,7 +288,7 @@ class RemoteSim:
         except BaseException:
             os.close(wfd)
             raise
-        s.chan = C.Channel(rfd, wfd, s.peer)
+        s.chan = C.Channel(rfd, wfd, s.peer, spin_s=self.spin_s)
         hello = P.hello_fields(client_pid=os.getpid(), batch_size=self.batch_size,
                                device=_device_text(self.device), config=to_dict(self.config))
         s.seq = 1

@@ -46,7 +46,7 @@ class Server:
 
     def __init__(self, fifo_dir: str, *, arch: str = "auto", accept_timeout_s: float | None = None,
                  parent_pid: int | None = None, remove_dir: bool = False, timeout_s: float = 5.0,
-                 sessions: int = 1, log=None):
+                 sessions: int = 1, spin_s: float = 0.0, log=None):
         self.fifo_dir = os.path.abspath(fifo_dir)
         self.arch = arch
         self.accept_timeout_s = accept_timeout_s
@@ -63,6 +63,7 @@ class Server:
         self._parent_gone = False
         self._rfd = None
         self.sessions = sessions
+        self.spin_s = spin_s
 
     # ------------------------------------------------------------------ lifecycle ---
     def run(self) -> int:
@@ -220,7 +221,7 @@ class Server:
                 reason = str(e)
         client = C.Peer("client", pid=client_pid if reason is None else None)
         wfd = C.open_write(os.path.join(self.fifo_dir, P.TO_AGENT), time.monotonic() + self.timeout_s, client)
-        self.chan = C.Channel(self._rfd, wfd, client)
+        self.chan = C.Channel(self._rfd, wfd, client, spin_s=self.spin_s)
         if reason is None:
             try:
                 welcome = self._setup(fields)
@@ -304,6 +305,10 @@ class Server:
                     pass
                 else:
                     error = f"ProtocolError: unexpected {msg.name} during the session"
+                if self.device.type == "cuda":
+                    import taichi as ti
+
+                    ti.sync()           # Taichi's launches are asynchronous on the GPU
                 M.sync(self.device)
             except Exception as e:      # reported to the agent; the session goes on
                 error = f"{type(e).__name__}: {e}"
