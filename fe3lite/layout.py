@@ -141,24 +141,34 @@ FLAGS = Layout([
     Column("steps", "count", "decision steps taken while connected in this episode"),
     Column("substeps", "count", "substeps simulated since scenario start (time_s = substeps * substep_dt)"),
     Column("last_action", "index", "action index of the last step"),
-    Column("los_after", "bool", "horizontal separation fell below the NMAC radius after the episode ended"),
+    Column("los_after", "bool", "after the episode ended, horizontal distance fell below R_nmac (1 + resolution "
+           "margin) with vertical overlap"),
     Column("nmac_after", "bool", "an NMAC (horizontal and vertical) happened after the episode ended"),
     Column("decisions_total", "count", "decision steps taken in this row since the simulator was built"),
 ])
 
 
 class Phase:
-    """Values of ``flags[:, phase]``."""
+    """Values of ``flags[:, phase]``; ``DOCS[value]`` says what each means."""
 
-    EMPTY = 0        # no scenario loaded
-    APPROACH = 1     # flying the routes, conflict not yet detected (only inside reset)
-    CONNECTED = 2    # the agent commands the ownship heading offset
-    ENDED = 3        # episode over (terminated or truncated), frozen until fly-out or reset
-    FLYOUT = 4       # flying direct to the destination after the episode
-    ARRIVED = 5      # fly-out finished: ownship at its destination (or time limit)
-    NO_CONFLICT = 6  # the scenario reached its end without any detected conflict
+    EMPTY = 0
+    APPROACH = 1
+    CONNECTED = 2
+    ENDED = 3
+    FLYOUT = 4
+    ARRIVED = 5
+    NO_CONFLICT = 6
 
     NAMES = ("EMPTY", "APPROACH", "CONNECTED", "ENDED", "FLYOUT", "ARRIVED", "NO_CONFLICT")
+    DOCS = (
+        "no scenario loaded",
+        "flying the routes, conflict not yet detected (only inside reset)",
+        "the agent commands the ownship heading offset",
+        "episode over (terminated or truncated), frozen until fly-out or reset",
+        "flying direct to the destination after the episode",
+        "fly-out finished: ownship at its destination (or at the simulated-time limit)",
+        "the scenario reached its end without any detected conflict (never connected)",
+    )
 
 
 # --- observation, memorandum Table 2 / SPEC 4.1, route frame, mirrored for left encounters ---
@@ -182,6 +192,25 @@ def obs_markdown() -> str:
     for i, c in enumerate(OBS.columns):
         lines.append(f"| {i} | `{c.name}` | {c.unit} | [{c.low:g}, {c.high:g}] | {c.doc} |")
     return "\n".join(lines)
+
+
+def phase_markdown() -> str:
+    lines = ["| value | phase | meaning |", "|---|---|---|"]
+    for v, (name, doc) in enumerate(zip(Phase.NAMES, Phase.DOCS)):
+        lines.append(f"| {v} | `{name}` | {doc} |")
+    return "\n".join(lines)
+
+
+def tables_markdown() -> str:
+    """The layout tables of docs/simulator.md, generated from the declarations above
+    (``experiments/print_layout.py --write docs/simulator.md`` refreshes the doc)."""
+    return "\n\n".join([
+        f"#### `state`: float32, (B, {len(STATE)})\n\nThe first {len(SCENARIO)} columns are the scenario "
+        "definition (`layout.SCENARIO`, the columns of a scenario file), copied in at reset.\n\n" + STATE.markdown(),
+        f"#### `flags`: int32, (B, {len(FLAGS)})\n\n" + FLAGS.markdown(),
+        "#### Phases (`flags[:, phase]`, `layout.Phase`)\n\n" + phase_markdown(),
+        f"#### `obs`: float32, (B, {OBS_DIM}), each scaled to [-1, 1] by its bound and clipped\n\n" + obs_markdown(),
+    ])
 
 
 S = STATE.idx

@@ -276,7 +276,7 @@ def test_truncation_is_separate_from_termination():
     st = sim.state
     # no terminal reward on truncation, only the step terms
     step_terms = -0.002 * st[:, S.step_energy_j] / 1000 + 0.001 * st[:, S.step_progress_m]
-    torch.testing.assert_close(st[:, S.reward], step_terms)
+    np.testing.assert_allclose(st[:, S.reward].numpy(), step_terms.numpy(), rtol=1e-6, atol=1e-7)
     # the final observation stays in the buffer, and ended rows no longer move
     obs = sim.obs.clone()
     sim.step(hold(sim))
@@ -288,7 +288,7 @@ def test_truncation_is_separate_from_termination():
         sim.step(hold(sim))
     ended = sim.phase == Phase.ENDED
     assert ended.any() and (sim.flags[ended, F.truncated] == 1).all()
-    assert (sim.state[ended, S.time_s] == pytest.approx(60.0, abs=1e-3))
+    assert ((sim.state[ended, S.time_s] - 60.0).abs() < 1e-3).all()
 
 
 def _assert_spec_reward(sim):
