@@ -202,6 +202,7 @@ def plots(results, runs_by_set, out_dir):
 
     set_names = list(results["sets"])
     labels = list(next(iter(results["sets"].values()))["summary"])
+    colors = {label: f"C{i}" for i, label in enumerate(labels)}          # the same colour in every figure
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
     width = 0.8 / max(len(labels), 1)
     x = np.arange(len(set_names))
@@ -219,25 +220,27 @@ def plots(results, runs_by_set, out_dir):
             vals = np.array([np.nan if v is None else v for v in vals], dtype=float)
             errs = np.array([0.0 if (e is None or not np.isfinite(e)) else e for e in errs], dtype=float)
             ax.bar(x + (j - (len(labels) - 1) / 2) * width, vals, width, yerr=errs if label == "ddqn" else None,
-                   label=label, capsize=3)
+                   label=label, capsize=3, color=colors[label])
     for ax, title in zip(axes, ("deconflicted (%)", "mean ΔE_t of deconflicted scenarios (kJ)")):
         ax.set_xticks(x)
         ax.set_xticklabels(set_names, rotation=20, ha="right")
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].set_ylim(0, 110)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=len(labels), fontsize=8,
+               bbox_to_anchor=(0.5, -0.1))
     _savefig_atomic(fig, os.path.join(out_dir, "success_energy.png"))
     plt.close(fig)
 
     # dE_t and success against the relative heading, on the largest set
-    big = max(set_names, key=lambda s: results["sets"][s]["evalset"]["count"])
+    big = max(set_names, key=lambda s: (results["sets"][s]["evalset"]["count"], s == "test_10k"))
     runs = runs_by_set[big]
     edges = np.arange(20.0, 161.0, 10.0)
     centers = (edges[:-1] + edges[1:]) / 2
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-    groups = {}
+    groups = {label: [] for label in labels}
     for label, r in runs.items():
-        groups.setdefault("ddqn" if label.startswith("ddqn[") else label, []).append(r)
+        groups["ddqn" if label.startswith("ddqn[") else label].append(r)
     for label, rs in groups.items():
         succ, energy = [], []
         for r in rs:
@@ -253,10 +256,12 @@ def plots(results, runs_by_set, out_dir):
             energy.append(e_row)
         with warnings.catch_warnings():          # an empty bin (no success) is NaN, not a warning
             warnings.simplefilter("ignore", RuntimeWarning)
-            axes[0].plot(centers, np.nanmean(np.array(succ), 0), marker="o", label=label)
-            axes[1].plot(centers, np.nanmean(np.array(energy), 0), marker="o", label=label)
-    axes[0].set_title(f"{big}: deconflicted (%) vs relative heading")
-    axes[1].set_title(f"{big}: mean ΔE_t of deconflicted scenarios (kJ) vs relative heading")
+            axes[0].plot(centers, np.nanmean(np.array(succ), 0), marker="o", label=label, color=colors[label])
+            axes[1].plot(centers, np.nanmean(np.array(energy), 0), marker="o", label=label, color=colors[label])
+    ddqn_note = ", DDQN: mean over seeds" if "ddqn" in groups else ""
+    fig.suptitle(f"{big}, in 10 deg bins of relative heading{ddqn_note}")
+    axes[0].set_title("deconflicted (%)")
+    axes[1].set_title("mean ΔE_t of deconflicted scenarios (kJ)")
     for ax in axes:
         ax.set_xlabel("relative heading (deg)")
         ax.grid(alpha=0.3)
