@@ -51,7 +51,8 @@ LATE_THRESHOLD_S = 60.0    # memorandum Eq. 5: a resolution with t_c below this 
 
 METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_count", "truncated_count",
            "los_after_count", "nmac_after_count", "closest_min_m", "closest_mean_m", "tc_at_resolution_min_s",
-           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s", "late_resolution_count",
+           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s",
+           "late_resolution_count",
            "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
            "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
            "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")

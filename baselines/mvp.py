@@ -64,13 +64,15 @@ class MVPConfig:
         finite_pos("margin", self.margin)
         finite_pos("head_on_threshold_m", self.head_on_threshold_m)
         if self.margin < 1.0:
-            raise ConfigError(f"MVPConfig.margin={self.margin!r} is invalid: must be >= 1 (a factor on the NMAC radius)")
+            raise ConfigError(f"MVPConfig.margin={self.margin!r} is invalid: must be >= 1 "
+                              "(a factor on the NMAC radius)")
         if self.lookahead_s is not None:
             finite_pos("lookahead_s", self.lookahead_s)
         if self.quantise not in QUANTISERS:
             raise ConfigError(f"MVPConfig.quantise={self.quantise!r} is invalid: must be one of {QUANTISERS}")
         if self.head_on_turn not in HEAD_ON_TURNS:
-            raise ConfigError(f"MVPConfig.head_on_turn={self.head_on_turn!r} is invalid: must be one of {HEAD_ON_TURNS}")
+            raise ConfigError(f"MVPConfig.head_on_turn={self.head_on_turn!r} is invalid: "
+                              f"must be one of {HEAD_ON_TURNS}")
 
 
 class MVP:

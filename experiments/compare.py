@@ -320,7 +320,8 @@ def main(argv=None) -> dict:
         if "none" in s:
             results["checks"]["none_deconflicts_0pct_of_paper_set"] = s["none"]["deconflicted_pct"] == 0.0
         if "exhaustive" in s:
-            results["checks"]["exhaustive_deconflicts_100pct_of_paper_set"] = s["exhaustive"]["deconflicted_pct"] == 100.0
+            results["checks"]["exhaustive_deconflicts_100pct_of_paper_set"] = (
+                s["exhaustive"]["deconflicted_pct"] == 100.0)
     md = markdown(_clean(results))
     _write_text_atomic(os.path.join(args.out, "compare.json"), json.dumps(_clean(results), indent=1, allow_nan=False))
     _write_text_atomic(os.path.join(args.out, "compare.md"), md)
