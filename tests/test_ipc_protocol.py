@@ -96,3 +96,19 @@ def _dead_pid() -> int:
         os._exit(0)
     os.waitpid(pid, 0)
     return pid
+
+
+def test_protocol_doc_matches_the_code():
+    """docs/protocol.md is the contract a foreign simulator is written from: its message table,
+    header example and buffer table must say what protocol.py does."""
+    import pathlib
+    import re
+
+    doc = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    rows = dict(re.findall(r"^\| (\d+) \| ([A-Z]+) \| (?:agent|sim|either)", doc, re.M))
+    assert {int(k): v for k, v in rows.items()} == P.MsgType.NAMES
+    assert P.encode(P.MsgType.STEP, 7, P.FLAG_VALIDATE).hex(" ") in doc
+    assert f"`{P.MAGIC:#010x}`" in doc and f"version {P.VERSION})" in doc
+    buffers = re.findall(r"^\| \d \| `(\w+)` \| (\w+) \|", doc, re.M)
+    assert buffers == [(b.name, b.dtype) for b in P.buffer_table(1)]
+    assert f"multiple of **{P.ALIGN} bytes**" in doc and f"multiple of **{P.PAGE}**" in doc

@@ -303,3 +303,22 @@ def read_info(text: str) -> dict:
 
 def format_info(info: dict) -> str:
     return "".join(f"{k} {v}\n" for k, v in info.items())
+
+
+def main(argv=None):
+    """``python -m fe3lite.ipc.protocol [B]``: print the HELLO body an agent sends for batch
+    size B (default 150) with the current layout: the reference for a foreign implementation."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    b = int(args[0]) if args else 150
+    if b < 1:
+        raise SystemExit(f"batch size {b} is invalid: must be >= 1")
+    from ..config import SimConfig, to_dict
+
+    body = encode_fields(hello_fields(client_pid=12345, batch_size=b, device="cpu", config=to_dict(SimConfig())))
+    sys.stdout.write(body.decode())
+
+
+if __name__ == "__main__":
+    main()
