@@ -56,7 +56,7 @@ class Server:
         self._log = log or (lambda s: print(f"fe3lite.serve[{os.getpid()}]: {s}", file=sys.stderr, flush=True))
         self.chan = None
         self.block = None
-        self.sim = None
+        self.sim = self.views = self.mask = None
         self._listening = False
         self._cleaned = False
         self._client_gone = False       # the agent died: nobody will read server.log any more
@@ -135,10 +135,11 @@ class Server:
             self.chan.close()
             self.chan = None
             self._rfd = None
+        # drop every view first, so that the mapping can really be unmapped
+        self.sim = self.views = self.mask = None
         if self.block is not None:
             self.block.close()
             self.block = None
-        self.sim = None
         for k in ("shm_name", "client_pid"):
             self._info.pop(k, None)
 
