@@ -151,7 +151,7 @@ def _cli(*args, timeout=60):
                           timeout=timeout, cwd=ROOT)
 
 
-def test_bad_files_give_a_clear_message_and_no_traceback(log_path, tmp_path):
+def test_bad_files_give_a_clear_message_and_no_traceback(log_path, tmp_path, capsys):
     data = open(log_path, "rb").read()
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
@@ -176,29 +176,38 @@ def test_bad_files_give_a_clear_message_and_no_traceback(log_path, tmp_path):
     cases = [(tmp_path / "missing.mcap", "no such file"), (empty, "empty"), (tmp_path, "is a directory"),
              (text, "not an MCAP file"), (png, "not an MCAP file"), (stub, "truncated before the end of the MCAP"),
              (head_only, "no complete scenario"), (other, "not an fe3lite trajectory log")]
+    from viewer.__main__ import main
+
     for i, (path, phrase) in enumerate(cases):
-        # every case through the reader; three of them also through the server entry point
-        for extra in (["--list"], ["--port", "0", "--exit-after", "0"])[:2 if i in (0, 3, 6) else 1]:
-            r = _cli(path, *extra)
-            assert r.returncode == 2, (path, extra, r.stdout, r.stderr)
-            assert "Traceback" not in r.stderr and f"viewer: error: {path}" in r.stderr, r.stderr
-            assert phrase in r.stderr, (phrase, r.stderr)
+        # every case through the command line's main (an exception would fail the test) ...
+        for extra in (["--list"], ["--png", tmp_path / "out.png"], ["--port", "0", "--exit-after", "0"]):
+            assert main([str(path), *map(str, extra)]) == 2, (path, extra)
+            err = capsys.readouterr().err
+            assert err.startswith(f"viewer: error: {path}") and phrase in err, (phrase, err)
+        # ... and two as real processes: exit status 2, one line, no traceback
+        if i in (3, 6):
+            r = _cli(path, "--port", "0", "--exit-after", "0")
+            assert r.returncode == 2 and "Traceback" not in r.stderr and phrase in r.stderr, r.stderr
+            assert r.stderr.strip().count("\n") == 0
     # a log cut in the middle (killed writer) still opens, with a warning
     half = tmp_path / "half.mcap"
     half.write_bytes(data[:len(data) // 2])
-    r = _cli(half, "--list")
-    assert r.returncode == 0 and "Traceback" not in r.stderr
-    assert "warning" in r.stderr and "#0000" in r.stdout
-    r = _cli(log_path, "--png", tmp_path / "x.png", "--scenario", 99)
-    assert r.returncode == 2 and "scenario 99 is not in the log" in r.stderr
+    assert main([str(half), "--list"]) == 0
+    out = capsys.readouterr()
+    assert "warning" in out.err and "#0000" in out.out
+    assert main([str(log_path), "--png", str(tmp_path / "x.png"), "--scenario", "99"]) == 2
+    assert "scenario 99 is not in the log" in capsys.readouterr().err
+    assert main([str(log_path), "--port", "70000"]) == 2
+    assert "--port 70000 is invalid" in capsys.readouterr().err
 
 
 def test_plot_writes_a_png_of_the_tracks(log_path, tmp_path):
     from PIL import Image
 
+    from viewer.__main__ import main
+
     out = tmp_path / "fig9.png"
-    r = _cli(log_path, "--png", out, "--scenario", 1)
-    assert r.returncode == 0, r.stderr
+    assert main([str(log_path), "--png", str(out), "--scenario", "1"]) == 0
     img = np.asarray(Image.open(out).convert("RGB")).astype(int)
     assert img.shape[0] > 500 and img.shape[1] > 500
 
@@ -266,16 +275,19 @@ def test_server_answers_http_and_streams_the_scene(log_path):
                 urllib.request.urlopen(base + p, timeout=10)
             assert e.value.code == 404
         with connect(f"ws://127.0.0.1:{v.port}", subprotocols=[f"viser-v{viser.__version__}"],
-                     max_size=None, open_timeout=10) as ws:
-            frames = []
+                     max_size=None, open_timeout=10, close_timeout=1) as ws:
+            msgs = []
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
+
+            def have_scene():
+                return (any("Time [s]" in str(m) for m in msgs)
+                        and any(m.get("name") == "/ownship/track" and _points_bytes(m) for m in msgs))
+
+            while time.monotonic() < deadline and not have_scene():
                 try:
-                    frames.append(ws.recv(timeout=1.0))
+                    msgs += _decode_frames([ws.recv(timeout=0.5)])
                 except TimeoutError:
-                    if frames:
-                        break
-            msgs = _decode_frames(frames)
+                    pass
             names = {m.get("name") for m in msgs if m.get("type") == "LineSegmentsMessage"}
             assert {"/ownship/track", "/ownship/connected", "/intruder/track", "/ownship/nmac_circle",
                     "/routes", "/conflict_point"} <= names
@@ -291,7 +303,7 @@ def test_server_answers_http_and_streams_the_scene(log_path):
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:
                 try:
-                    more += _decode_frames([ws.recv(timeout=1.0)])
+                    more += _decode_frames([ws.recv(timeout=0.5)])
                 except TimeoutError:
                     break
                 if any(m.get("name") == "/ownship/track" and _points_bytes(m) for m in more):

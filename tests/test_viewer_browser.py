@@ -55,23 +55,30 @@ class CDP:
         r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
         return r.get("result", {}).get("value")
 
-    def screenshot(self):
+    def screenshot(self, attempts=10):
         from PIL import Image
 
-        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        for k in range(attempts):
+            try:
+                data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+                break
+            except RuntimeError as e:          # the page is between documents: try again shortly
+                if "Not attached" not in str(e) or k == attempts - 1:
+                    raise
+                time.sleep(0.5)
         return data, np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(np.int16)
 
     def close(self):
         self.ws.close()
 
 
-def _start_chromium(user_dir):
+def _start_chromium(user_dir, url="about:blank"):
     args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
             "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync",
             "--disable-extensions", "--mute-audio", "--hide-scrollbars", "--window-size=1280,800",
             f"--user-data-dir={user_dir}", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
-            "about:blank"]
+            url]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     port_file = os.path.join(user_dir, "DevToolsActivePort")
     deadline = time.monotonic() + 30
@@ -87,11 +94,11 @@ def _start_chromium(user_dir):
     raise TimeoutError("chromium did not open its DevTools port in 30 s")
 
 
-def _page_ws(port):
+def _page_ws(port, url_prefix=""):
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as r:
-            pages = [t for t in json.load(r) if t.get("type") == "page"]
+            pages = [t for t in json.load(r) if t.get("type") == "page" and t.get("url", "").startswith(url_prefix)]
         if pages:
             return pages[0]["webSocketDebuggerUrl"]
         time.sleep(0.2)
@@ -134,10 +141,9 @@ def test_chromium_renders_the_viewer_and_follows_the_slider(tmp_path_factory):
     user_dir = tempfile.mkdtemp(prefix="chromium-")
     proc, cdp = None, None
     try:
-        proc, dev_port = _start_chromium(user_dir)
-        cdp = CDP(_page_ws(dev_port))
+        proc, dev_port = _start_chromium(user_dir, viewer.url)      # opens the viewer page directly
+        cdp = CDP(_page_ws(dev_port, viewer.url))
         cdp.call("Page.enable")
-        cdp.call("Page.navigate", url=viewer.url)
         # the canvas renders: ownship blue and intruder orange tracks appear in the 3-D view
         png, full = _wait_for(cdp, lambda im: _blue(im) > 800 and _orange(im) > 800, "the blue and orange tracks")
         cdp.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")

@@ -158,7 +158,7 @@ class Viewer:
         centre, ext = sc.bounds(self.log.ordered())
         cam = self.server.initial_camera
         cam.look_at = tuple(float(v) for v in centre)
-        cam.position = (float(centre[0]), float(centre[1] - 0.3 * ext), float(centre[2] + 2.3 * ext))
+        cam.position = (float(centre[0]), float(centre[1] - 0.25 * ext), float(centre[2] + 1.9 * ext))
         cam.up = (0.0, 0.0, 1.0)
         self.h_grid.width = self.h_grid.height = float(2 * np.ceil(ext + 1))
         self.h_grid.position = (float(centre[0]), float(centre[1]), 0.0)

@@ -45,7 +45,8 @@ def plot_scenario(track, path, *, dpi: int = 150, title: str | None = None):
             intr = track.intr[:, :2] * km
             seg = sc.polyline_segments(np.c_[own, np.zeros(len(own))])[:, :, :2]
             conn = track.connected[:len(seg)]
-            ax.add_collection(LineCollection(seg[~conn], colors=[_rgb(sc.OWN_RGB)], linewidths=2.0, zorder=3))
+            # the whole track as one line (no joints between segments), the connected part on top
+            ax.plot(own[:, 0], own[:, 1], color=_rgb(sc.OWN_RGB), lw=2.0, zorder=3, solid_capstyle="round")
             if conn.any():
                 ax.add_collection(LineCollection(seg[conn], colors=[_rgb(sc.OWN_CONNECTED_RGB)], linewidths=4.0,
                                                  zorder=3))
