@@ -148,6 +148,15 @@ FLAGS = Layout([
 ])
 
 
+def buffer_column(name: str):
+    """("state", index) or ("flags", index) of a column by its name; KeyError listing all names."""
+    if name in STATE.names:
+        return "state", STATE.names.index(name)
+    if name in FLAGS.names:
+        return "flags", FLAGS.names.index(name)
+    raise KeyError(f"unknown column {name!r}; state: {', '.join(STATE.names)}; flags: {', '.join(FLAGS.names)}")
+
+
 class Phase:
     """Values of ``flags[:, phase]``; ``DOCS[value]`` says what each means."""
 

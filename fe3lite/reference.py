@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from .config import SimConfig
-from .layout import FLAGS, OBS, OBS_DIM, SCENARIO, STATE, F, Phase, S
+from .layout import FLAGS, OBS, OBS_DIM, SCENARIO, STATE, F, Phase, S, buffer_column
 from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, POWER_NAMES, TIME_EPS_S, P, pack
 from .power import power_parts_from_values
 from .scenarios import ScenarioSet, validate_table
@@ -543,11 +543,8 @@ class ReferenceSim:
         return ref
 
     def column(self, name: str) -> np.ndarray:
-        if name in STATE.names:
-            return self.state[:, STATE.index(name)]
-        if name in FLAGS.names:
-            return self.flags[:, FLAGS.index(name)]
-        raise KeyError(f"unknown column {name!r}; state: {', '.join(STATE.names)}; flags: {', '.join(FLAGS.names)}")
+        buffer, k = buffer_column(name)
+        return getattr(self, buffer)[:, k]
 
     @property
     def connected(self):

@@ -23,7 +23,7 @@ import torch
 from . import _kernels as K
 from . import runtime
 from .config import SimConfig
-from .layout import FLAGS, OBS_DIM, SCENARIO, STATE, F, Phase, S
+from .layout import FLAGS, OBS_DIM, SCENARIO, STATE, F, Phase, S, buffer_column
 from .params import pack
 from .scenarios import ScenarioSet, validate_table
 
@@ -80,11 +80,8 @@ class Simulator:
     # ------------------------------------------------------------------ columns ---
     def column(self, name: str) -> torch.Tensor:
         """A (B,) view of a state column (float32) or flag column (int32), by layout name."""
-        if name in STATE.names:
-            return self.state[:, STATE.index(name)]
-        if name in FLAGS.names:
-            return self.flags[:, FLAGS.index(name)]
-        raise KeyError(f"unknown column {name!r}; state: {', '.join(STATE.names)}; flags: {', '.join(FLAGS.names)}")
+        buffer, k = buffer_column(name)
+        return getattr(self, buffer)[:, k]
 
     @property
     def phase(self):

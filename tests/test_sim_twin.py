@@ -6,6 +6,7 @@ import torch
 from simcheck import VARIED, assert_flags_equal, assert_obs_close, assert_state_close, random_connected
 
 import fe3lite
+from fe3lite import _kernels
 from fe3lite import reference as ref
 from fe3lite.layout import F, Phase, S
 from fe3lite.params import pack
@@ -87,7 +88,6 @@ def test_power_kernel_matches_numpy_model():
         prm = torch.tensor(pack(fe3lite.SimConfig(power=pc)), dtype=torch.float32)
         out = torch.empty(len(vh), dtype=torch.float32)
         f32 = [torch.tensor(x, dtype=torch.float32) for x in (vh, vz, yaw)]
-        from fe3lite import _kernels
         _kernels.power_kernel(prm, *f32, out)
         want = power_w(vh, vz, yaw, pc)
         assert np.all(np.isfinite(out.numpy()))
