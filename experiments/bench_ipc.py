@@ -9,7 +9,9 @@ Measured in one run, on the same machine and backend, alternating the two modes 
 - decision steps per second for each batch size: a training-like loop (one step of every
   row with random actions, then a masked reset of the rows whose episode ended), counting
   only real decisions (the ``decisions_total`` flag column, incremented for connected rows),
-  after a staggered start so that episodes of every age are in flight.
+  after a staggered start so that episodes of every age are in flight; also the CPU time per
+  decision of all the processes involved (agent, and simulator for the remote mode), which
+  other users' load on a shared machine distorts much less than wall time.
 
 The remote side is one ``python -m fe3lite.serve --sessions 0`` process serving a session per
 batch size.
@@ -94,14 +96,32 @@ class Loop:
             self.k += 1
 
 
-def timed(loop, steps, backend):
+def cpu_ns(pids) -> int:
+    """CPU time (ns) used so far by every thread of these processes (/proc/<pid>/task/*/schedstat)."""
+    total = 0
+    for pid in pids:
+        base = f"/proc/{pid}/task"
+        for tid in os.listdir(base):
+            try:
+                with open(f"{base}/{tid}/schedstat") as f:
+                    total += int(f.read().split()[0])
+            except (OSError, ValueError, IndexError):
+                pass
+    return total
+
+
+def timed(loop, steps, backend, pids):
+    """(decisions/s, seconds per iteration, decisions, CPU ns of pids) of one timed run."""
     d0 = decisions(loop.sim)
     sync(backend)
+    c0 = cpu_ns(pids)
     t0 = time.perf_counter()
     loop.run(steps)
     sync(backend)
     dt = time.perf_counter() - t0
-    return (decisions(loop.sim) - d0) / dt, dt / steps
+    cpu = cpu_ns(pids) - c0
+    n = decisions(loop.sim) - d0
+    return n / dt, dt / steps, n, cpu
 
 
 def main():
@@ -146,13 +166,15 @@ def main():
                       ("empty step, in-process", "empty_step_inprocess")):
         print(f"  {name:<28} {lat[key]['median']:>9.1f} {lat[key]['p99']:>9.1f}")
     print(f"  protocol cost of a step (median remote - in-process): {lat['step_overhead_median']:.1f} us")
-    print("\ndecision steps/s     median of the runs                      best run")
-    print("     B         in-process      remote remote/in    in-process      remote remote/in  "
-          "ms/iter in / remote")
+    print("\ndecision steps/s     median of the runs                      best run"
+          "                 CPU ns per decision (all processes)")
+    print("     B         in-process      remote remote/in    in-process      remote remote/in"
+          "    in-process   remote  in/remote")
     for r in result["throughput"]:
         print(f"{r['batch']:>6} {r['inprocess_decisions_per_s']:>18,.0f} {r['remote_decisions_per_s']:>11,.0f} "
-              f"{r['ratio']:>9.1%} {r['inprocess_best']:>13,.0f} {r['remote_best']:>11,.0f} {r['ratio_best']:>9.1%}  "
-              f"{r['inprocess_ms_per_iteration']:>7.3f} / {r['remote_ms_per_iteration']:.3f}")
+              f"{r['ratio']:>9.1%} {r['inprocess_best']:>13,.0f} {r['remote_best']:>11,.0f} {r['ratio_best']:>9.1%}"
+              f" {r['inprocess_cpu_ns_per_decision']:>13,.0f} {r['remote_cpu_ns_per_decision']:>8,.0f}"
+              f" {r['cpu_ratio']:>10.1%}")
     g = result["goals"]
     print(f"\ngoal median ping-pong <= {GOAL_PING_US:g} us: {'met' if g['ping_met'] else 'NOT met'}; "
           f"goal remote >= {GOAL_RATIO_4096:.0%} of in-process at B=4096: "
@@ -189,13 +211,18 @@ def run_all(args, sizes, backend, fifo_dir):
             loop.run(3)
         rates = {k: [] for k in loops}
         per_step = {k: [] for k in loops}
+        cpu = {k: [0, 0] for k in loops}     # decisions, CPU ns (agent + simulator processes)
+        pids = {"inprocess": [os.getpid()], "remote": [os.getpid(), remote.server_pid]}
         order = list(loops)
         for i in range(args.repeats):       # short runs, in pairs, order alternating: load drift cancels
             for k in (order if i % 2 == 0 else order[::-1]):
-                r, s = timed(loops[k], args.steps, backend)
+                r, s, n, c = timed(loops[k], args.steps, backend, pids[k])
                 rates[k].append(r)
                 per_step[k].append(s)
+                cpu[k][0] += n
+                cpu[k][1] += c
         remote.close()
+        cpu_per = {k: c / max(n, 1) for k, (n, c) in cpu.items()}
         med = {k: statistics.median(v) for k, v in rates.items()}
         pair_ratio = statistics.median(a / b for a, b in zip(rates["remote"], rates["inprocess"]))
         best = {k: max(v) for k, v in rates.items()}
@@ -203,6 +230,9 @@ def run_all(args, sizes, backend, fifo_dir):
                      "remote_decisions_per_s": med["remote"], "ratio": pair_ratio,
                      "inprocess_best": best["inprocess"], "remote_best": best["remote"],
                      "ratio_best": best["remote"] / best["inprocess"],
+                     "inprocess_cpu_ns_per_decision": cpu_per["inprocess"],
+                     "remote_cpu_ns_per_decision": cpu_per["remote"],
+                     "cpu_ratio": cpu_per["inprocess"] / cpu_per["remote"],
                      "inprocess_ms_per_iteration": 1e3 * statistics.median(per_step["inprocess"]),
                      "remote_ms_per_iteration": 1e3 * statistics.median(per_step["remote"]),
                      "inprocess_all": [round(x) for x in rates["inprocess"]],

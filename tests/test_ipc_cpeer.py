@@ -43,9 +43,9 @@ class Peer:
         self.popen = subprocess.Popen([binary, self.dir], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT)
 
-    def connect(self, **kw):
+    def connect(self, config=None, **kw):
         kw.setdefault("timeout_s", 5.0)
-        return RemoteSim(B, fifo_dir=self.dir, **kw)
+        return RemoteSim(B, config, fifo_dir=self.dir, **kw)
 
     def finish(self, timeout=5.0):
         rc = self.popen.wait(timeout)
@@ -175,6 +175,15 @@ def test_c_peer_checks_the_layout_it_is_sent(peer, monkeypatch):
     with pytest.raises(HandshakeRefused, match="column state 'own_x' is missing"):
         peer.connect()
     assert peer.finish()[0] == 4
+
+
+def test_client_refuses_a_welcome_that_does_not_fit_its_config(peer):
+    cfg = fe3lite.SimConfig(max_offset_deg=30)          # 61 actions; the C peer only knows 91
+    with pytest.raises(HandshakeRefused, match="n_actions: the client expects 61, the simulator answered 91"):
+        peer.connect(config=cfg)
+    rc, log = peer.finish()
+    assert rc == 4 and "the client refused the handshake: n_actions" in log
+    assert os.listdir(peer.dir) == []
 
 
 def test_c_peer_killed_mid_step_the_client_raises_and_cleans_up(peer):

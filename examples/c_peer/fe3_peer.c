@@ -411,8 +411,9 @@ int main(int argc, char **argv) {
     for (;;) {
         if (recv_msg(&m) != 0) die(EXIT_PEER, "client pid %d is gone (pipe closed or process ended)", (int)g_client_pid);
         if (first) { shm_unlink(g_shm_name); g_shm_name[0] = 0; write_info(); first = 0; }
-        free(m.body);
         if (m.version != PROTOCOL_VERSION) die(EXIT_PEER, "message of protocol version %u", m.version);
+        if (m.type == REFUSE) die(EXIT_HANDSHAKE, "the client refused the handshake: %s", m.body);
+        free(m.body);
         char err[512] = "";
         const float dt = params[p_dt];
         if (m.type == STEP) {
