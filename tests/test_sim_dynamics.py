@@ -243,7 +243,7 @@ def test_route_following_flyout_reaches_destination_with_route_energy():
     # dE_t: flown path + direct leg - original route = 0 on the route
     np.testing.assert_allclose(st[:, S.extra_energy_j], 0.0, atol=0.5)
     sim.flyout()
-    st = sim.state.double()
+    st = sim.state.double().numpy()
     assert (sim.phase == Phase.ARRIVED).all() and (sim.flags[:, F.own_arrived] == 1).all()
     np.testing.assert_array_equal(st[:, [S.own_x, S.own_y]], st[:, [S.own_xd, S.own_yd]])
     assert (st[:, S.dist_to_dest_m] == 0).all()
@@ -253,7 +253,7 @@ def test_route_following_flyout_reaches_destination_with_route_energy():
     assert (sim.flags[:, F.nmac_after] == 1).all()      # still on the collision course after the end
     windy = int(np.argmax(np.hypot(st[:, S.wind_x], st[:, S.wind_y])))
     twin = ref.ReferenceSim(1)
-    twin.reset(st[windy:windy + 1, :S.cp_y + 1].numpy())
+    twin.reset(st[windy:windy + 1, :S.cp_y + 1])
     while twin.connected.any():
         twin.step(np.array([HOLD]))
     twin.flyout()
