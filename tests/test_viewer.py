@@ -129,6 +129,44 @@ def test_read_log_gives_per_scenario_tracks(log_path):
     assert log.metadata["fe3lite.run"]["user"]["run"] == "test"
 
 
+def test_fast_reader_agrees_with_the_official_reader_in_every_file_layout(log_path, tmp_path):
+    """The viewer walks records itself; it must see what mcap's reader sees, chunked (zstd,
+    lz4, none) or not."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(log_path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        msgs = list(r.iter_messages(log_time_order=False))
+        meta = [(m.name, m.metadata) for m in r.iter_metadata()]
+    want = read_log(log_path)
+    states = [json.loads(m.data) for _, c, m in msgs if c.topic == "/scenarios/0002/state"]
+    assert len(want.scenarios[2]) == len(states)
+    assert np.array_equal(want.scenarios[2].columns["own_x"], [s["own_x"] for s in states])
+    layouts = {"lz4": dict(compression=CompressionType.LZ4), "none": dict(compression=CompressionType.NONE),
+               "unchunked": dict(use_chunking=False)}
+    for name, kw in layouts.items():
+        path = tmp_path / f"{name}.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f, chunk_size=64 * 1024, **kw)
+            w.start()
+            sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+            cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                    for k, c in summary.channels.items()}
+            for mname, md in meta:
+                w.add_metadata(mname, md)
+            for _, c, m in msgs:
+                w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
+            w.finish()
+        got = read_log(path)
+        assert sorted(got.scenarios) == sorted(want.scenarios) and not got.truncated, name
+        for k, tr in want.scenarios.items():
+            assert np.array_equal(got.scenarios[k].t, tr.t), name
+            assert got.scenarios[k].outcome == tr.outcome and got.scenarios[k].events == tr.events, name
+        assert got.metadata == want.metadata
+
+
 def test_viewer_never_imports_the_simulator(log_path, tmp_path):
     code = (
         "import sys\n"

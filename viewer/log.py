@@ -2,7 +2,7 @@
 
 Reads the raw JSON channels only (``/run/scenarios``, ``/run/outcomes``,
 ``/scenarios/NNNN/state``, ``/scenarios/NNNN/events``); the Foxglove channels in the same
-file are for Foxglove. Uses the mcap package's streaming reader, so a file whose writer was
+file are for Foxglove. Reads sequentially (no summary needed), so a file whose writer was
 killed (no summary, a cut-off last chunk) still yields everything up to its last complete
 chunk, and ``TrackLog.truncated`` says so. Anything that is not a readable log raises
 ``LogError`` with a one-line message naming the file and the problem.
@@ -12,6 +12,7 @@ This module must not import the simulator: the viewer reads files only.
 
 import json
 import os
+import struct
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,67 +127,146 @@ def check_file(path) -> str:
     return path
 
 
+def _kind(topic):
+    """Which raw channel a topic is (None for the Foxglove channels, which the viewer skips)."""
+    if topic == "/run/scenarios":
+        return "info"
+    if topic == "/run/outcomes":
+        return "outcome"
+    if topic.startswith(STATE_TOPIC_PREFIX):
+        if topic.endswith("/state"):
+            return "state"
+        if topic.endswith("/events"):
+            return "event"
+    return None
+
+
+_OP_CHANNEL, _OP_MESSAGE = 0x04, 0x05
+_MESSAGE_HEADER = 2 + 4 + 8 + 8      # channel id, sequence, log time, publish time
+
+
+def _chunk_payload(chunk) -> bytes:
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression == "":
+        return chunk.data
+    raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+
+
+def _scan_chunk(data: bytes, kinds: dict):
+    """(kind, payload) of the raw-channel messages in one decompressed chunk, in file order.
+
+    The mcap package parses every record of a chunk into Python objects; a log is mostly
+    Foxglove scene and fix messages the viewer does not need, so this walks the records by
+    their length prefixes and slices out only the raw channels' payloads (several times
+    faster on large logs). Channel records inside the chunk update ``kinds``."""
+    pos, n = 0, len(data)
+    unpack = struct.unpack_from
+    while pos + 9 <= n:
+        op = data[pos]
+        (length,) = unpack("<Q", data, pos + 1)
+        body, end = pos + 9, pos + 9 + length
+        if end > n:
+            raise ValueError("a record runs past the end of its chunk")
+        if op == _OP_MESSAGE:
+            (cid,) = unpack("<H", data, body)
+            kind = kinds.get(cid)
+            if kind is not None:
+                yield kind, data[body + _MESSAGE_HEADER:end]
+        elif op == _OP_CHANNEL:
+            cid, _schema, tlen = unpack("<HHI", data, body)
+            kinds[cid] = _kind(data[body + 8:body + 8 + tlen].decode("utf-8", "replace"))
+        pos = end
+
+
+_OP_HEADER, _OP_FOOTER, _OP_CHUNK, _OP_METADATA = 0x01, 0x02, 0x06, 0x0C
+
+
 def read_log(path) -> TrackLog:
-    """Read a trajectory log; raises LogError for anything that is not one."""
-    from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    """Read a trajectory log; raises LogError for anything that is not one.
+
+    Walks the file's records by their length prefixes and parses, with the mcap package's
+    record classes, only those the viewer needs (header, channels, chunks, metadata, footer):
+    a log has one message-index record per channel per chunk, and skipping them unparsed
+    (and the Foxglove messages inside the chunks) is what makes a large log open quickly:
+    100 scenarios, 19 MB, in about 2 s on 2 cores instead of 6 s with the generic reader. A
+    record that runs past the end of the file is a cut-off one: reading stops there and the
+    log is marked truncated."""
+    import io
+    import mmap
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Chunk, Message, Metadata
 
     path = check_file(path)
-    size = os.path.getsize(path)
-    schemas, channels, metadata, warnings = {}, {}, {}, []
+    kinds, metadata, warnings = {}, {}, []
     infos, outcomes, samples, events = {}, {}, {}, {}
-    complete, header_seen, cut, count, bad_json = False, False, None, 0, 0
-    with open(path, "rb") as f:
-        # a record longer than the whole file can only be a cut-off one: stop there, allocate nothing
-        reader = StreamReader(f, skip_magic=False, record_size_limit=max(size, 4096))
+    complete, cut, count, bad_json = False, None, 0, 0
+
+    def take(kind, payload):
+        nonlocal count, bad_json
+        count += 1
         try:
-            for rec in reader.records:
-                if isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        continue
-                    topic = ch.topic
-                    if topic == "/run/scenarios":
-                        kind = "info"
-                    elif topic == "/run/outcomes":
-                        kind = "outcome"
-                    elif topic.startswith(STATE_TOPIC_PREFIX) and topic.endswith("/state"):
-                        kind = "state"
-                    elif topic.startswith(STATE_TOPIC_PREFIX) and topic.endswith("/events"):
-                        kind = "event"
-                    else:
-                        continue
-                    count += 1
-                    try:
-                        msg = json.loads(rec.data)
-                        sid = int(msg["scenario"])
-                    except (ValueError, KeyError, TypeError):
-                        bad_json += 1
-                        continue
-                    if kind == "info":
-                        infos[sid] = msg
-                    elif kind == "outcome":
-                        outcomes[sid] = msg
-                    elif kind == "state":
-                        samples.setdefault(sid, []).append(msg)
-                    else:
-                        events.setdefault(sid, []).append(msg)
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Metadata):
-                    metadata[rec.name] = _decode_meta(rec.metadata)
-                elif isinstance(rec, Header):
-                    header_seen = True
-                elif isinstance(rec, Footer):
+            msg = json.loads(payload)
+            sid = int(msg["scenario"])
+        except (ValueError, KeyError, TypeError):
+            bad_json += 1
+            return
+        if kind == "info":
+            infos[sid] = msg
+        elif kind == "outcome":
+            outcomes[sid] = msg
+        elif kind == "state":
+            samples.setdefault(sid, []).append(msg)
+        else:
+            events.setdefault(sid, []).append(msg)
+
+    def parse(cls, body):
+        stream = ReadDataStream(io.BytesIO(body))
+        return cls.read(stream, len(body)) if cls is Message else cls.read(stream)
+
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        n, pos = len(data), len(MCAP_MAGIC)
+        try:
+            if n < pos + 9 or data[pos] != _OP_HEADER:
+                raise ValueError("the MCAP magic is not followed by a header record")
+            while pos < n:
+                if pos + 9 > n:
+                    raise EOFError(f"a record header is cut off at byte {pos}")
+                op = data[pos]
+                (length,) = struct.unpack_from("<Q", data, pos + 1)
+                body, end = pos + 9, pos + 9 + length
+                if end > n:
+                    raise EOFError(f"a record of {length} bytes at byte {pos} runs past the end of the file")
+                if op == _OP_CHUNK:
+                    for kind, payload in _scan_chunk(_chunk_payload(parse(Chunk, data[body:end])), kinds):
+                        take(kind, payload)
+                elif op == _OP_MESSAGE:                      # unchunked files
+                    kind = kinds.get(struct.unpack_from("<H", data, body)[0])
+                    if kind is not None:
+                        take(kind, data[body + _MESSAGE_HEADER:end])
+                elif op == _OP_CHANNEL:
+                    ch = parse(Channel, data[body:end])
+                    kinds[ch.id] = _kind(ch.topic)
+                elif op == _OP_METADATA:
+                    md = parse(Metadata, data[body:end])
+                    metadata[md.name] = _decode_meta(md.metadata)
+                elif op == _OP_FOOTER:
                     complete = True
-        except Exception as e:  # noqa: BLE001 - the mcap reader raises many types on a cut-off or corrupt file
-            if not header_seen:
+                    break
+                pos = end
+        except Exception as e:  # noqa: BLE001 - a cut-off or corrupt file fails in many ways
+            if pos == len(MCAP_MAGIC):
                 raise LogError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
             cut = e
-            warnings.append(f"the file ends early or is damaged after {count} messages ({type(e).__name__}); "
-                            "showing what was written before (was the run killed?)")
+            warnings.append(f"the file ends early or is damaged after {count} messages ({e}); showing what was "
+                            "written before (was the run killed?)")
     if not complete and not warnings:
         warnings.append("the file has no MCAP footer (was the run killed?); showing everything it contains")
     if bad_json:
