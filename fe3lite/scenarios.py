@@ -325,9 +325,13 @@ class ScenarioSet:
         if doc.get("version") != VERSION:
             raise ScenarioError(f"{where}: version={doc.get('version')!r} is not supported (this fe3lite reads "
                                 f"version {VERSION})")
-        for key in ("generator", "params", "seed", "count", "columns", "scenarios", "labels"):
+        for key in _REQUIRED:
             if key not in doc:
                 raise ScenarioError(f"{where}: field {key!r} is missing")
+        unknown = sorted(set(doc) - set(_REQUIRED) - {"format", "version", "first_index"})
+        if unknown:   # e.g. a misspelt optional field, which would otherwise be silently ignored
+            raise ScenarioError(f"{where}: unknown field(s) {unknown}; known: "
+                                f"{sorted(_REQUIRED + ('format', 'version', 'first_index'))}")
         gen = doc["generator"]
         if gen not in GENERATORS and gen != "custom":
             raise ScenarioError(f"{where}: generator={gen!r} is unknown; expected one of "
@@ -356,6 +360,9 @@ class ScenarioSet:
         if unknown:
             raise ScenarioError(f"{where}: scenarios has unknown column(s) {unknown}")
         labs = {k: _column(labels, k, count, f"{where}: labels") for k in LABELS}
+        unknown = sorted(set(labels) - set(LABELS))
+        if unknown:
+            raise ScenarioError(f"{where}: labels has unknown column(s) {unknown}; known: {list(LABELS)}")
         try:
             return cls(table, labs, gen, doc["params"], seed, first)
         except ScenarioError as e:
@@ -366,6 +373,9 @@ class _NonFinite(ValueError):
     def __init__(self, literal):
         super().__init__(literal)
         self.literal = literal
+
+
+_REQUIRED = ("generator", "params", "seed", "count", "columns", "scenarios", "labels")
 
 
 def _refuse_constant(name):

@@ -71,6 +71,8 @@ MALFORMED = [
     ("wrong format tag", _set(["format"], "bluesky.scn"), ["format='bluesky.scn'", "fe3lite.scenarios"]),
     ("wrong version", _set(["version"], 2), ["version=2", "version 1"]),
     ("missing field", _pop("seed"), ["'seed'", "missing"]),
+    ("unknown field (misspelt first_index)", _set(["first_idx"], 5), ["unknown field", "first_idx", "first_index"]),
+    ("unknown label", _set(["labels", "speed"], [1, 2, 3]), ["labels", "unknown", "speed"]),
     ("unknown generator", _set(["generator"], "random"), ["generator='random'", "paper"]),
     ("bad params value", _set(["params", "side"], "up"), ["params.side='up'", "'right'"]),
     ("unknown params field", _set(["params", "speed"], 3), ["params", "'speed'"]),
