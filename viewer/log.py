@@ -266,9 +266,10 @@ def read_log(path) -> TrackLog:
                 raise LogError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
             cut = e
             warnings.append(f"the file ends early or is damaged after {count} messages ({e}); showing what was "
-                            "written before (was the run killed?)")
+                            "written before (is it still being written, or was the run killed?)")
     if not complete and not warnings:
-        warnings.append("the file has no MCAP footer (was the run killed?); showing everything it contains")
+        warnings.append("the file has no MCAP footer (it is still being written, or the run was killed); "
+                        "showing everything it contains")
     if bad_json:
         warnings.append(f"{bad_json} messages were not valid JSON track messages and were skipped")
     run = metadata.get("fe3lite.run")
