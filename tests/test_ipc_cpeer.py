@@ -53,8 +53,7 @@ class Peer:
 
     def kill(self):
         if self.popen.poll() is None:
-            os.kill(self.popen.pid, signal.SIGCONT)
-            self.popen.kill()
+            self.popen.kill()             # SIGKILL ends a stopped process too, without running it again
             self.popen.wait()
 
 
