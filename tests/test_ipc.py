@@ -10,7 +10,6 @@ behind, which it must recover.
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
