@@ -80,8 +80,8 @@ class _Session:
                 self.pending = False
             M.sync(self.device)         # our writes to the block are complete before the peer reads it
             self.seq += 1
-            self.pending = True
             self.chan.send(P.encode(msg_type, self.seq, arg, body), self.timeout_s)
+            self.pending = True         # from here on an answer is owed to us
             reply = self.chan.recv(self.reply_timeout_s if timeout_s is None else timeout_s, what=what)
             self.pending = False
             if reply.version != P.VERSION:
