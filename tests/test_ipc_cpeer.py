@@ -221,3 +221,23 @@ def test_hung_peer_times_out_and_a_new_peer_recovers_its_directory(peer, peer_bi
         assert os.listdir(peer.dir) == []
     finally:
         again.kill()
+
+
+def test_an_interrupted_request_does_not_desynchronise_the_session(peer, monkeypatch):
+    sim = peer.connect()
+    sim.reset(fe3lite.generate("paper", B, seed=6))
+    chan = sim._session.chan
+    real_recv = chan.recv
+
+    def interrupted(*a, **k):                     # Ctrl-C while waiting: the answer stays in the pipe
+        monkeypatch.setattr(chan, "recv", real_recv)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(chan, "recv", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        sim.step(torch.full((B,), 47))
+    sim.step(torch.full((B,), 47))                # reads the owed DONE first, then its own
+    assert (sim.column("steps") == 2).all()
+    assert (sim.column("own_x") == sim.column("own_x0") + 4).all()
+    sim.close()
+    assert peer.finish()[0] == 0
