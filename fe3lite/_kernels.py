@@ -191,14 +191,15 @@ def _turn(h, cmd, cos_max, sin_max, turn_angle):
 
 
 @ti.func
-def _move(p, step, step2, dest, direct):
+def _move(p, step, step2, dest, direct, settled):
     """Move by one substep's displacement (step, step2 = |step|^2); when flying direct, detect
-    arrival (destination within this substep's travel, or already passed).
+    arrival (destination within this substep's travel, or already passed once the heading has
+    settled on the command: while still turning back towards the destination it is not passed).
     Returns (p, fraction of the substep flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
-    if direct and (d.dot(d) <= step2 or d.dot(step) <= 0.0):
+    if direct and (d.dot(d) <= step2 or (settled and d.dot(step) <= 0.0)):
         frac = ti.min(ti.sqrt(d.dot(d) / step2), 1.0)
         p = dest
         arrived = 1
@@ -260,7 +261,7 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
                     flown = ti.sqrt(step2)
                 else:
                     on_cmd = True
-            po, frac, arr = _move(po, step, step2, dest_o, own_direct)
+            po, frac, arr = _move(po, step, step2, dest_o, own_direct, on_cmd)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
@@ -270,7 +271,7 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
                 own_arr = 1
                 state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
         if intr_arr == 0:
-            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True)
+            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True, True)
         n += 1
         if intr_arr == 0:
             r = pi - po

@@ -174,13 +174,14 @@ def _turn(h, cmd, cos_max, sin_max, turn_angle):
     return h, turned, limited
 
 
-def _move(p, step, step2, dest, direct):
+def _move(p, step, step2, dest, direct, settled):
     """Move by one substep's displacement; when flying direct, detect arrival (destination
-    within this substep's travel, or already passed). Returns (p, fraction flown, arrived)."""
+    within this substep's travel, or already passed once the heading has settled on the command).
+    Returns (p, fraction flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
-    if direct and (d.dot(d) <= step2 or d.dot(step) <= 0.0):
+    if direct and (d.dot(d) <= step2 or (settled and d.dot(step) <= 0.0)):
         frac = min(math.sqrt(d.dot(d) / step2), 1.0)
         p = dest
         arrived = 1
@@ -237,7 +238,7 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
                     flown = math.sqrt(step2)
                 else:
                     on_cmd = True
-            po, frac, arr = _move(po, step, step2, dest_o, own_direct)
+            po, frac, arr = _move(po, step, step2, dest_o, own_direct, on_cmd)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
@@ -247,7 +248,7 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
                 own_arr = 1
                 st[S.arrival_time_s] = (n + frac) * dt
         if intr_arr == 0:
-            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True)
+            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True, True)
         n += 1
         if intr_arr == 0:
             r = pi - po

@@ -70,16 +70,14 @@ def current() -> Runtime:
 def versions() -> dict:
     """Versions of the stack, for benchmark and run records."""
     import platform
+    from importlib import metadata
 
-    import numpy
-    import taichi
-
-    out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": numpy.__version__,
-           "taichi": ".".join(map(str, taichi.__version__))}
-    for mod in ("torchrl", "tensordict"):
+    out = {"python": platform.python_version(), "torch": torch.__version__}
+    # read installed versions without importing the packages (torchrl takes seconds to import)
+    for dist in ("numpy", "taichi", "torchrl", "tensordict"):
         try:
-            out[mod] = __import__(mod).__version__
-        except ImportError:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
             pass
     return out
 

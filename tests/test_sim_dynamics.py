@@ -319,3 +319,27 @@ def test_reward_is_the_spec_formula():
         sim.step(torch.from_numpy(rng.integers(0, 91, 64)))
         terminated += list(_assert_spec_reward(sim))
     assert terminated.count(1) >= 20 and terminated.count(0) >= 20
+
+
+def test_flyout_that_turns_back_is_not_an_arrival():
+    """Regression: a fly-out that starts by turning back more than ~105 deg must not count the
+    destination as 'already passed' while the heading is still turning (it flies the whole way)."""
+    import numpy as np
+
+    from fe3lite import evalsets
+    from fe3lite.layout import S
+
+    es = evalsets.stress_late(20)
+    sim = fe3lite.Simulator(20, es.sim_config)
+    sim.reset(es.scenarios)
+    while bool(sim.connected.any()):
+        sim.step(torch.zeros(20, dtype=torch.int64))        # hold -45 deg until the episode ends
+    sim.flyout()
+    st = sim.state.numpy().astype(np.float64)
+    route_len = np.hypot(st[:, S.own_xd] - st[:, S.own_x0], st[:, S.own_yd] - st[:, S.own_y0])
+    # no wind: any flown path is at least the straight route, and so is its energy
+    assert np.all(st[:, S.own_path_m] >= route_len - 1.0)
+    assert np.all(st[:, S.own_energy_j] >= st[:, S.route_energy_j] * (1 - 1e-5))
+    assert np.all(sim.column("own_arrived").numpy() == 1)
+    at_dest = np.hypot(st[:, S.own_xd] - st[:, S.own_x], st[:, S.own_yd] - st[:, S.own_y])
+    assert np.all(at_dest < 1e-3)
