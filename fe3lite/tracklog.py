@@ -206,8 +206,9 @@ class TrackLogger:
     """
 
     def __init__(self, path, *, metadata: dict | None = None, origin=DEFAULT_ORIGIN, scenarios=None,
-                 max_scenarios: int | None = None, first_index: int = 0, scene: bool = True, location: bool = True, scene_every: int = 1,
-                 flush_interval_s: float = 1.0, chunk_size: int = 256 * 1024):
+                 max_scenarios: int | None = None, first_index: int = 0, scene: bool = True,
+                 location: bool = True, scene_every: int = 1, flush_interval_s: float = 1.0,
+                 chunk_size: int = 256 * 1024):
         from mcap.writer import Writer
 
         self.origin = check_origin(origin)
@@ -300,16 +301,21 @@ class TrackLogger:
             raise TrackLogError(f"{self.path}: the logger is closed")
         if not self._metadata_written:
             self._write_run_metadata(sim)
+        if kind not in ("reset", "step", "flyout", "end"):
+            raise TrackLogError(f"event kind {kind!r} is unknown: expected reset, step, flyout or end")
+        if kind != "reset" and self._batch < 0:
+            raise TrackLogError(f"got a {kind!r} event before any 'reset': pass the logger to rollout.run as "
+                                "on_event, or call it after every simulator call starting with reset")
+        if kind in ("step", "flyout") and not self._logged_rows(self._rows):
+            return                  # nothing of this batch is logged (max_scenarios): skip the host copy
         st = sim.state[:rows].detach().cpu().numpy()
         fl = sim.flags[:rows].detach().cpu().numpy()
         if kind == "reset":
             self._on_reset(st, fl, rows)
         elif kind in ("step", "flyout"):
             self._on_advance(st, fl)
-        elif kind == "end":
-            self._on_end(st, fl)
         else:
-            raise TrackLogError(f"event kind {kind!r} is unknown: expected reset, step, flyout or end")
+            self._on_end(st, fl)
         self._maybe_flush()
 
     on_event = __call__

@@ -222,6 +222,8 @@ def test_bad_arguments_are_refused_by_name(tmp_path):
     with tracklog.TrackLogger(tmp_path / "d.mcap") as log:
         with pytest.raises(tracklog.TrackLogError, match="event kind 'jump'"):
             log("jump", sim, 2)
+        with pytest.raises(tracklog.TrackLogError, match="before any 'reset'"):
+            log("step", sim, 2)
     with pytest.raises(tracklog.TrackLogError, match="closed"):
         log("reset", sim, 2)
 
@@ -230,7 +232,7 @@ def test_max_scenarios_first_index_and_raw_only(tmp_path):
     from tracklog_helpers import PARAMS, mixed_policy
 
     scen = fe3lite.generate("paper", 3, seed=1, params=PARAMS)
-    sim = fe3lite.Simulator(3)
+    sim = fe3lite.Simulator(2)        # the second batch is not logged at all
     path = tmp_path / "sel.mcap"
     tracklog.log_rollout(sim, scen, mixed_policy, path, origin=(0.0, 0.0), max_scenarios=2, first_index=10,
                          scene=False, location=False)
