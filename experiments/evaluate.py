@@ -33,6 +33,8 @@ def main(argv=None):
     ap.add_argument("--no-outcomes", action="store_true", help="omit per-scenario outcomes from the JSON")
     ap.add_argument("--log", default=None, help="MCAP trajectory log path (default: next to --out)")
     ap.add_argument("--no-log", action="store_true", help="do not write the MCAP trajectory log")
+    ap.add_argument("--log-max-scenarios", type=int, default=500,
+                    help="log the tracks of the first N scenarios only (default 500; metrics use all)")
     args = ap.parse_args(argv)
 
     import fe3lite
@@ -67,15 +69,13 @@ def main(argv=None):
             "params": scen.params, "seed": scen.seed, "backend": rt.backend, "versions": fe3lite.runtime.versions()}
     hook, logger = None, None
     if not args.no_log:
-        try:
-            from fe3lite import tracklog
-        except ImportError:
-            tracklog = None
-        if tracklog is not None:
-            log_path = Path(args.log) if args.log else out.with_suffix(".mcap")
-            logger = tracklog.TrackLogger(log_path, metadata={**meta, "sim_config": fe3lite.config.to_dict(sim_cfg)},
-                                          scenarios=scen)
-            hook = logger
+        from fe3lite import tracklog
+
+        log_path = Path(args.log) if args.log else out.with_suffix(".mcap")
+        logger = tracklog.TrackLogger(log_path, metadata={**meta, "sim_config": fe3lite.config.to_dict(sim_cfg)},
+                                      scenarios=scen, max_scenarios=args.log_max_scenarios)
+        hook = logger
+        meta["log"] = str(log_path)
     t0 = time.perf_counter()
     try:
         outcomes = rollout.run(sim, scen, GreedyPolicy(qnet), flyout=True, on_event=hook)

@@ -5,7 +5,7 @@ Presets:
 - ``paper``: exactly the memorandum / SPEC 4.5 protocol (150 right-side training scenarios,
   50 epochs, 100 fixed validation scenarios, 100 updates of 256 per collected time step,
   epsilon 1 -> 0.25 over 500k transitions, replay 300k, Adam 1e-5, gamma 0.99, soft update
-  zeta 0.99, MLP 3 x 64 LeakyReLU, no NMAC penalty).
+  zeta 0.99, MLP 3 x 64 LeakyReLU, no NMAC penalty, reward distance in m).
 - ``quick``: the README's main job: a few minutes on 2 CPU cores.
 - ``large``: thousands of parallel scenarios (for a GPU).
 - ``tiny``: seconds; for smoke tests.
@@ -59,7 +59,7 @@ class TrainConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
     validate_with_flyout: bool = True    # validation also flies out, measuring post-resolution separation
-    log_tracks: bool = False             # write an MCAP trajectory log of the final validation
+    log_tracks: bool = True              # write runs/<name>/val_tracks.mcap: the final validation's tracks
 
     def __post_init__(self):
         if self.preset not in PRESETS:

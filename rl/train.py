@@ -152,9 +152,10 @@ class Trainer:
             t0 = time.perf_counter()
         return steps, t_env, t_learn
 
-    def validate(self, policy=None):
+    def validate(self, policy=None, on_event=None):
         policy = policy or GreedyPolicy(self.qnet)
-        return rollout.run(self.val_sim, self.val_set, policy, flyout=self.cfg.validate_with_flyout)
+        return rollout.run(self.val_sim, self.val_set, policy, flyout=self.cfg.validate_with_flyout,
+                           on_event=on_event)
 
     def run(self):
         cfg = self.cfg
@@ -201,7 +202,19 @@ class Trainer:
         """Final validation (with fly-out), figures and final.json."""
         from . import plots
 
-        val = self.validate()
+        logger = None
+        if self.cfg.log_tracks:
+            from fe3lite import tracklog
+
+            logger = tracklog.TrackLogger(
+                self.out / "val_tracks.mcap", scenarios=self.val_set,
+                metadata={"run": self.cfg.run_name, "epoch": self.epoch, "seed": self.cfg.seed,
+                          "config": self.cfg.to_dict(), "versions": fe3lite.runtime.versions()})
+        try:
+            val = self.validate(on_event=logger)
+        finally:
+            if logger is not None:
+                logger.close()
         final = metrics.set_metrics(val)
         final["epochs"] = self.epoch
         if self.best is not None:

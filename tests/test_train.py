@@ -32,7 +32,7 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
     for a, b in zip(full.qnet.parameters(), resumed.qnet.parameters()):
         assert torch.equal(a, b)
     for name in ("metrics.csv", "config.json", "final.json", "figures/fig5_deconflicted.png", "checkpoints/best.pt",
-                 "figures/fig9_tracks.png", "checkpoints/last.pt", "checkpoints/epoch_002.pt"):
+                 "figures/fig9_tracks.png", "checkpoints/last.pt", "checkpoints/epoch_002.pt", "val_tracks.mcap"):
         assert (tmp_path / "part" / name).is_file(), name
     # a finished run refuses to be overwritten, and resume refuses a different config
     with pytest.raises(FileExistsError, match="--resume"):
@@ -55,12 +55,17 @@ def test_train_and_evaluate_scripts_smoke(tmp_path):
     assert rows[0].startswith("epoch,train/deconflicted_pct") and len(rows) == 2
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"), str(run / "checkpoints" / "last.pt"),
-                        "--count", "6", "--seed", "3", "--side", "both", "--out", str(out), "--no-log"],
+                        "--count", "6", "--seed", "3", "--side", "both", "--out", str(out)],
                        capture_output=True, text=True, timeout=300, env=_env())
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["metrics"]["scenarios"] == 6 and len(res["outcomes"]["resolved"]) == 6
     assert "deconflicted_strict_pct" in res["metrics"]
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "eval.mcap", "rb") as f:          # the trajectory log, on by default
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    assert topics and res["log"].endswith("eval.mcap")
     # a bad checkpoint is refused with a message, not a traceback
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
