@@ -53,6 +53,7 @@ class TrainConfig:
     eps_end: float = 0.25
     eps_anneal_transitions: int = 500_000
     learner: str = "fused"               # "fused" (fast, same maths) or "torchrl" (DQNLoss + Adam)
+    remote: bool = False                 # run the simulator in its own process (shared memory + FIFOs)
     torch_threads: int = 1               # torch intra-op threads (0: torch's default); one is fastest for a
                                          # 64-wide MLP on a small CPU shared with the simulator's threads
     # simulator and reward (SPEC 2-4)

@@ -84,7 +84,9 @@ class Trainer:
             torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
         self.train_set, self.val_set = scenario_sets(cfg)
-        sim = fe3lite.Simulator(cfg.envs, cfg.sim, device=self.device)
+        from fe3lite.ipc import make_simulator
+
+        sim = make_simulator(cfg.envs, cfg.sim, device=self.device, remote=cfg.remote)
         self.env = Fe3liteEnv(sim, self.train_set, schedule="epoch", validate_actions=False)
         self.n_actions = sim.n_actions
         self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
@@ -100,7 +102,7 @@ class Trainer:
             self.learner = FusedLearner(self.qnet, self.replay, **kw)
         else:
             self.learner = TorchRLLearner(self.actor, self.replay, **kw)
-        self.val_sim = fe3lite.Simulator(cfg.val_scenarios, cfg.sim, device=self.device)
+        self.val_sim = make_simulator(cfg.val_scenarios, cfg.sim, device=self.device, remote=cfg.remote)
         self.history = []
         self.best = None
         self._best_pending = False

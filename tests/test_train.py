@@ -122,3 +122,16 @@ def test_paper_preset_is_the_memorandum_protocol():
     assert (r.w_energy, r.w_progress, r.w_late, r.w_extra_energy, r.w_nmac) == (-0.002, 0.001, -0.5, -0.001, 0.0)
     assert (r.energy_unit_j, r.distance_unit_m, c.train_side) == (1000.0, 1.0, "right")
     assert TrainConfig.from_dict(c.to_dict()) == c
+
+
+def test_training_runs_on_the_process_separated_simulator(tmp_path):
+    """remote=True: the same tiny run with the simulator in its own process gives the same metrics."""
+    local = Trainer(preset("tiny", epochs=1), tmp_path / "local", progress=False)
+    local.run()
+    remote = Trainer(preset("tiny", epochs=1, remote=True), tmp_path / "remote", progress=False)
+    try:
+        remote.run()
+    finally:
+        for s in (remote.env.sim, remote.val_sim):
+            s.close()
+    assert _strip_times(remote.history) == _strip_times(local.history)
