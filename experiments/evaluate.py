@@ -40,7 +40,8 @@ def main(argv=None):
     import fe3lite
     from fe3lite import metrics, rollout
     from fe3lite.config import ConfigError, SimConfig, from_dict
-    from fe3lite.scenarios import ScenarioError, ScenarioSet, write_json_atomic
+    from fe3lite.atomic import write_json
+    from fe3lite.scenarios import ScenarioError, ScenarioSet
     from rl.policy import CheckpointError, GreedyPolicy, load_qnet, read_checkpoint
 
     try:
@@ -86,7 +87,7 @@ def main(argv=None):
     result = {**meta, "wall_s": wall, "metrics": metrics.set_metrics(outcomes)}
     if not args.no_outcomes:
         result["outcomes"] = {k: v.tolist() for k, v in outcomes.columns.items()}
-    write_json_atomic(out, result)
+    write_json(out, result)
     print(json.dumps({"out": str(out), **result["metrics"], "wall_s": round(wall, 2)}))
     return 0
 

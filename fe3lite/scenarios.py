@@ -17,12 +17,11 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import units
+from . import atomic, units
 from .layout import SCENARIO
 
 FORMAT = "fe3lite.scenarios"
@@ -293,7 +292,7 @@ class ScenarioSet:
 
     def save(self, path):
         """Write atomically (temporary file + rename): a crash never leaves a half-written set."""
-        write_json_atomic(path, self.to_json())
+        atomic.write_json(path, self.to_json())
 
     @classmethod
     def load(cls, path) -> "ScenarioSet":
@@ -405,23 +404,3 @@ def _column(data, name, count, where):
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             raise ScenarioError(f"{where}.{name}[{r}] = {v!r}: must be a number")
     return np.asarray(col, dtype=np.float64)
-
-
-def write_json_atomic(path, obj):
-    """Write JSON to path atomically (same-directory temporary file, fsync, rename)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, allow_nan=False, separators=(",", ":"))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise

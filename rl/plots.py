@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from fe3lite.atomic import atomic_path  # noqa: E402
+
 FIGURES = (
     ("fig5_deconflicted.png", "deconflicted_pct", "deconflicted scenarios (%)"),
     ("fig6_closest_distance.png", "closest_connected_min_m", "closest distance while connected, min (m)"),
@@ -17,12 +19,11 @@ FIGURES = (
 
 
 def _save(fig, path):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(".tmp-" + path.name)
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    finally:
+        plt.close(fig)
 
 
 def training_figures(history, out_dir):

@@ -11,10 +11,11 @@ Only "format", "version", "net" and "qnet" are needed to act; the rest is for re
 """
 
 import os
-import tempfile
 
 import torch
 from torch import nn
+
+from fe3lite.atomic import atomic_file
 
 CHECKPOINT_FORMAT = "fe3lite.ddqn"
 CHECKPOINT_VERSION = 1
@@ -49,23 +50,9 @@ class GreedyPolicy:
 
 
 def atomic_torch_save(obj, path):
-    """torch.save to a temporary file in the same directory, fsync, rename."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """torch.save, atomically (see ``fe3lite.atomic``)."""
+    with atomic_file(path, "wb") as f:
+        torch.save(obj, f)
 
 
 def save_checkpoint(path, qnet, net_spec: dict, **extra):

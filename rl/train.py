@@ -15,7 +15,6 @@ import csv
 import io
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -30,7 +29,7 @@ import fe3lite
 from fe3lite import metrics, rollout
 from fe3lite.config import ConfigError
 from fe3lite.layout import S
-from fe3lite.scenarios import write_json_atomic
+from fe3lite.atomic import write_json, write_text
 
 from .config import TrainConfig
 from .env import Fe3liteEnv, outcome_arrays
@@ -116,7 +115,7 @@ class Trainer:
                 raise FileExistsError(f"{self.out} already holds a run; use --resume to continue it or pick "
                                       "another --name")
             self.out.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.out / "config.json", cfg.to_dict())
+            write_json(self.out / "config.json", cfg.to_dict())
         from torch.utils.tensorboard import SummaryWriter
         self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.epoch + 1 if resume else None)
 
@@ -222,7 +221,7 @@ class Trainer:
         if self.best is not None:
             final["best_epoch"] = self.best["epoch"]
             final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}
-        write_json_atomic(self.out / "final.json", final)
+        write_json(self.out / "final.json", final)
         tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
         np.savez(self.out / "tracks_val0.npz", **tracks)
         plots.training_figures(self.history, self.out / "figures")
@@ -252,8 +251,8 @@ class Trainer:
         w = csv.DictWriter(buf, fieldnames=keys)
         w.writeheader()
         w.writerows(self.history)
-        _write_text_atomic(self.out / "metrics.csv", buf.getvalue())
-        _write_text_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+        write_text(self.out / "metrics.csv", buf.getvalue())
+        write_text(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
 
     def _save(self):
         ck = {
@@ -294,18 +293,6 @@ class Trainer:
         torch.set_rng_state(ck["rng"]["torch"].cpu())
         if ck["rng"]["cuda"]:
             torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
-
-
-def _write_text_atomic(path, text):
-    import tempfile
-
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def first_scenario_tracks(val_set, cfg, policy, device) -> dict:

@@ -1,0 +1,62 @@
+"""Atomic file writes: a result file is either the old one or the complete new one, never half.
+
+Everything is written to a temporary file in the destination's folder, flushed and fsynced,
+given the permissions of a normally created file (mkstemp makes 0600), then renamed over the
+destination; on any error the temporary file is removed and the destination is untouched.
+"""
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+
+
+def _publish(tmp, path):
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
+@contextmanager
+def atomic_path(path, suffix=""):
+    """Yield a temporary path next to ``path``; on success it replaces ``path``.
+
+    For writers that want a file name (``np.savez``, ``fig.savefig``); ``suffix`` keeps the
+    extension such writers look at."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)
+    os.close(fd)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        _publish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@contextmanager
+def atomic_file(path, mode="w"):
+    """Yield an open file (``mode`` "w" or "wb") whose content replaces ``path`` on success."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode={mode!r} is invalid: must be 'w' or 'wb'")
+    with atomic_path(path) as tmp:
+        with open(tmp, mode) as f:
+            yield f
+            f.flush()
+
+
+def write_json(path, obj):
+    """JSON (no NaN/inf, compact) written atomically."""
+    with atomic_file(path) as f:
+        json.dump(obj, f, allow_nan=False, separators=(",", ":"))
+
+
+def write_text(path, text: str):
+    with atomic_file(path) as f:
+        f.write(text)
