@@ -59,26 +59,37 @@ def bench_kernels(batch, steps, repeats, stagger, seed, backend):
     actions = [torch.randint(0, sim.n_actions, (batch,), generator=g, device=sim.device) for _ in range(16)]
     staggered_start(sim, src, actions, stagger)
 
-    def run(n):
+    def run(n, with_reset=True):
         for k in range(n):
             sim.step(actions[k % len(actions)], check=False)
-            sim.reset(src, sim.flags[:, F.phase] != Phase.CONNECTED, check=False)
+            if with_reset:
+                sim.reset(src, sim.flags[:, F.phase] != Phase.CONNECTED, check=False)
 
-    run(3)                                   # compile and warm the caches
-    sync(backend)
-    rates, seconds, cpu_ns = [], [], []
-    for _ in range(repeats):
+    def timed(with_reset):
         d0 = decisions(sim.flags)
         sync(backend)
         t0, c0 = time.perf_counter(), time.process_time()
-        run(steps)
+        run(steps, with_reset)
         sync(backend)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = decisions(sim.flags) - d0
-        rates.append(n / dt)
+        return n / dt, dt, cpu, n
+
+    run(3)                                   # compile and warm the caches
+    sync(backend)
+    rates, seconds, cpu_ns, step_rates = [], [], [], []
+    for _ in range(repeats):
+        # the step kernel alone (SPEC point 4), from a copy of the same state, then the same
+        # steps with the masked auto-reset of ended rows that a training loop also runs
+        snap = sim.snapshot()
+        step_rates.append(timed(False)[0])
+        sim.load_snapshot(snap)
+        rate, dt, cpu, n = timed(True)
+        rates.append(rate)
         seconds.append(dt / steps)
         cpu_ns.append(1e9 * cpu / n)
-    return {"batch": batch, "decisions_per_s_median": statistics.median(rates),
+    return {"batch": batch, "step_only_decisions_per_s_median": statistics.median(step_rates),
+            "decisions_per_s_median": statistics.median(rates),
             "decisions_per_s": [round(r) for r in rates], "ms_per_step_median": 1e3 * statistics.median(seconds),
             "cpu_ns_per_decision_median": statistics.median(cpu_ns),
             "connected_fraction": float(sim.connected.float().mean())}
@@ -126,13 +137,15 @@ def main():
         r["cpu_ratio_vs_twin"] = twin["cpu_ns_per_decision"] / r["cpu_ns_per_decision_median"]
 
     print(f"fe3lite simulator, {rt.backend} backend ({rt.cpu_threads} CPU threads), decision step "
-          f"{cfg.decision_dt_s:g} s = {cfg.n_substeps} substeps, random actions, masked auto-reset")
-    print(f"| {'B':>7} | {'decisions/s, median':>19} | {'min .. max':>19} | {'ms/step':>8} | "
+          f"{cfg.decision_dt_s:g} s = {cfg.n_substeps} substeps, random actions; 'step kernel only' times the "
+          "steps alone, the other columns steps + masked auto-reset of ended rows")
+    print(f"| {'B':>7} | {'step kernel only':>16} | {'decisions/s, median':>19} | {'min .. max':>19} | {'ms/step':>8} | "
           f"{'CPU ns/decision':>15} | {'x twin (wall)':>13} | {'x twin (CPU)':>12} |")
-    print(f"|{'-' * 9}|{'-' * 21}|{'-' * 21}|{'-' * 10}|{'-' * 17}|{'-' * 15}|{'-' * 14}|")
+    print(f"|{'-' * 9}|{'-' * 18}|{'-' * 21}|{'-' * 21}|{'-' * 10}|{'-' * 17}|{'-' * 15}|{'-' * 14}|")
     for r in results:
         lo, hi = min(r["decisions_per_s"]), max(r["decisions_per_s"])
-        print(f"| {r['batch']:>7} | {r['decisions_per_s_median'] / 1e6:>17.2f} M | "
+        print(f"| {r['batch']:>7} | {r['step_only_decisions_per_s_median'] / 1e6:>14.2f} M | "
+              f"{r['decisions_per_s_median'] / 1e6:>17.2f} M | "
               f"{lo / 1e6:>7.2f} .. {hi / 1e6:>6.2f} M | {r['ms_per_step_median']:>8.3f} | "
               f"{r['cpu_ns_per_decision_median']:>15.0f} | {r['ratio_vs_twin']:>13.0f} | "
               f"{r['cpu_ratio_vs_twin']:>12.0f} |")
