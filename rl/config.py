@@ -142,7 +142,7 @@ def _quick_sim():
 
 PRESETS = {
     "paper": {},
-    "quick": dict(epochs=30, updates_per_step=16, lr=1e-4, eps_end=0.1, eps_anneal_transitions=40_000,
+    "quick": dict(epochs=30, updates_per_step=32, lr=3e-5, eps_end=0.25, eps_anneal_transitions=100_000,
                   replay_size=100_000, sim=_quick_sim()),
     "large": dict(train_scenarios=8192, val_scenarios=1000, epochs=30, updates_per_step=4, lr=3e-4, batch_size=1024,
                   eps_end=0.05, eps_anneal_transitions=2_000_000, replay_size=1_000_000, soft_update_zeta=0.95,
