@@ -29,7 +29,21 @@ def make_actor(qnet: nn.Module, action_spec):
     return QValueActor(qnet, in_keys=["observation"], spec=action_spec)
 
 
-class TorchRLLearner:
+class _LossStats:
+    """Mean TD loss since the last ``take_stats()``, accumulated on the device (one sync per read)."""
+
+    def _init_stats(self, device):
+        self.loss_sum = torch.zeros((), device=device)
+        self.count = 0
+
+    def take_stats(self):
+        mean = (self.loss_sum / max(self.count, 1)).item()
+        self.loss_sum.zero_()
+        self.count = 0
+        return {"td_loss": mean}
+
+
+class TorchRLLearner(_LossStats):
     """DQNLoss(l2, double_dqn, delay_value) + Adam + SoftUpdate, sampling with rb.sample()."""
 
     name = "torchrl"
@@ -41,8 +55,7 @@ class TorchRLLearner:
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=lr)
         self.replay = replay
         self.batch_size = batch_size
-        self.loss_sum = torch.zeros((), device=_device(actor))
-        self.count = 0
+        self._init_stats(_device(actor))
 
     def update_on(self, batch):
         out = self.loss(batch)
@@ -69,18 +82,13 @@ class TorchRLLearner:
         self.optim.load_state_dict(sd["optim"])
         self.loss.target_value_network_params.load_state_dict(sd["target"])
 
-    def take_stats(self):
-        mean = (self.loss_sum / max(self.count, 1)).item()
-        self.loss_sum.zero_()
-        self.count = 0
-        return {"td_loss": mean}
 
 
 def _device(module):
     return next(module.parameters()).device
 
 
-class FusedLearner:
+class FusedLearner(_LossStats):
     """The same Double DQN update with a manual MLP forward/backward and fused Adam.
 
     qnet must be an ``nn.Sequential`` of Linear layers separated by one kind of elementwise
@@ -111,8 +119,7 @@ class FusedLearner:
         self.gamma = gamma
         self.tau = 1.0 - soft_update_zeta
         self.batch_size = batch_size
-        self.loss_sum = torch.zeros((), device=dev)
-        self.count = 0
+        self._init_stats(dev)
         self._views = None
 
     def _adam_state(self):
@@ -228,11 +235,6 @@ class FusedLearner:
         for t, s in zip(self.target, sd["target"]):
             t.copy_(s)
 
-    def take_stats(self):
-        mean = (self.loss_sum / max(self.count, 1)).item()
-        self.loss_sum.zero_()
-        self.count = 0
-        return {"td_loss": mean}
 
 
 def clone_qnet(qnet):
