@@ -171,16 +171,22 @@ class FusedLearner(_LossStats):
 
     def loss_and_grads(self, obs, action, reward, next_obs, terminated):
         """Loss and gradients of the Double DQN objective on one batch (no optimiser step)."""
+        return self._loss_and_grads(torch.cat([obs, next_obs]), action, reward, terminated)
+
+    def _loss_and_grads(self, obs_both, action, reward, terminated):
+        """As ``loss_and_grads`` with s and s' stacked in one (2b, obs_dim) tensor."""
         p = [t.detach() for t in self.params]
-        b = obs.shape[0]
+        b = obs_both.shape[0] // 2
+        next_obs = obs_both[b:]
         # one online pass over [s; s'] (the s' half is only used for the argmax)
-        q_both, zs, hs = self._forward(torch.cat([obs, next_obs]), p, keep=True)
+        q_both, zs, hs = self._forward(obs_both, p, keep=True)
         q, q_next_online = q_both[:b], q_both[b:]
         zs = [z[:b] for z in zs]
         hs = [h[:b] for h in hs]
         with torch.no_grad():
             q_next_target, _, _ = self._forward(next_obs, self.target)
-            a_star = q_next_online.argmax(dim=-1, keepdim=True)
+            # max(...).indices: the first maximum, as argmax, at half its cost on the CPU
+            a_star = q_next_online.max(dim=-1, keepdim=True).indices
             v_next = q_next_target.gather(-1, a_star)
             y = reward + self.gamma * (1.0 - terminated) * v_next
         a = action.unsqueeze(-1)
@@ -203,21 +209,37 @@ class FusedLearner(_LossStats):
                        st["next", "terminated"])
         return self._views
 
-    def sample(self):
+    def _sample_stacked(self):
+        """A uniform mini-batch: ([s; s'] (2b, obs_dim), a, r, terminated), gathered from the
+        replay storage into a preallocated buffer (no concatenation)."""
         obs, act, rew, nobs, term = self._views or self._storage_views()
-        idx = torch.randint(len(self.replay), (self.batch_size,), device=obs.device)
+        b = self.batch_size
+        if getattr(self, "_x", None) is None or self._x.shape[1] != obs.shape[1]:
+            self._x = torch.empty(2 * b, obs.shape[1], dtype=obs.dtype, device=obs.device)
+        idx = torch.randint(len(self.replay), (b,), device=obs.device)
+        torch.index_select(obs, 0, idx, out=self._x[:b])
+        torch.index_select(nobs, 0, idx, out=self._x[b:])
         pick = lambda t: torch.index_select(t, 0, idx)  # noqa: E731
-        return pick(obs), pick(act), pick(rew).reshape(-1, 1), pick(nobs), pick(term).reshape(-1, 1).to(obs.dtype)
+        return self._x, pick(act), pick(rew).reshape(-1, 1), pick(term).reshape(-1, 1).to(obs.dtype)
+
+    def sample(self):
+        """A uniform mini-batch (s, a, r, s', terminated)."""
+        x, act, rew, term = self._sample_stacked()
+        b = self.batch_size
+        return x[:b].clone(), act, rew, x[b:].clone(), term
 
     def update_on(self, obs, action, reward, next_obs, terminated):
-        loss, grads = self.loss_and_grads(obs, action, reward, next_obs, terminated)
+        self._apply(*self.loss_and_grads(obs, action, reward, next_obs, terminated))
+
+    def _apply(self, loss, grads):
         self._adam_step(grads)
         self.loss_sum += loss
         self.count += 1
 
     def update(self, n: int):
         for _ in range(n):
-            self.update_on(*self.sample())
+            x, act, rew, term = self._sample_stacked()
+            self._apply(*self._loss_and_grads(x, act, rew, term))
 
     @torch.no_grad()
     def soft_update(self):
