@@ -32,7 +32,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from fe3lite.layout import OBS, OBS_DIM, F, Phase, S
+from fe3lite.layout import OBS_DIM, F, Phase, S
 from fe3lite.scenarios import ScenarioSet, validate_table
 
 # per-episode outcome columns kept for the epoch metrics (state float / flag int)
@@ -175,10 +175,6 @@ class Fe3liteEnv(EnvBase):
     def _set_seed(self, seed):
         # the simulator is deterministic; randomness lives in the scenario table and the policy
         return seed
-
-
-def obs_names():
-    return [c.name for c in OBS.columns]
 
 
 def outcome_arrays(results: dict) -> dict:

@@ -17,8 +17,6 @@ so that its update loop makes no host round-trip. ``tests/test_learner.py`` chec
 give the same loss, gradients and parameters on the same batch.
 """
 
-import copy
-
 import torch
 from torch import nn
 from torchrl.modules import QValueActor
@@ -256,11 +254,3 @@ class FusedLearner(_LossStats):
         self._adam_state()
         for t, s in zip(self.target, sd["target"]):
             t.copy_(s)
-
-
-
-def clone_qnet(qnet):
-    return copy.deepcopy(qnet)
-
-
-LEARNERS = {"torchrl": TorchRLLearner, "fused": FusedLearner}

@@ -104,7 +104,6 @@ class Trainer:
         self.val_sim = make_simulator(cfg.val_scenarios, cfg.sim, device=self.device, remote=cfg.remote)
         self.history = []
         self.best = None
-        self._best_pending = False
         self.epoch = 0
         self.transitions = 0
         self.updates = 0
@@ -235,13 +234,6 @@ class Trainer:
         key = (val_m.get("deconflicted_strict_pct", val_m["deconflicted_pct"]), -val_m["extra_energy_mean_kj"])
         if self.best is None or key > self.best["key"]:
             self.best = {"key": key, "epoch": self.epoch}
-            self._best_pending = True
-
-    def _write_best(self, ck):
-        if getattr(self, "_best_pending", False):
-            atomic_torch_save({**ck, "progress": {**ck["progress"], "best": True}},
-                              self.out / "checkpoints" / "best.pt")
-            self._best_pending = False
 
     def _write_metrics(self):
         keys = list(self.history[0].keys())
@@ -262,7 +254,9 @@ class Trainer:
                                                            "updates": self.updates},
         }
         atomic_torch_save(ck, self.out / "checkpoints" / f"epoch_{self.epoch:03d}.pt")
-        self._write_best(ck)
+        if self.best is not None and self.best["epoch"] == self.epoch:    # this epoch is the new best
+            atomic_torch_save({**ck, "progress": {**ck["progress"], "best": True}},
+                              self.out / "checkpoints" / "best.pt")
         ck.update({
             "best": self.best,
             "learner": self.learner.state_dict(), "egreedy": self.egreedy.state_dict(),
