@@ -21,16 +21,9 @@ from fe3lite.ipc import channel as C
 from fe3lite.ipc import protocol as P
 from fe3lite.layout import STATE, F, Phase, S
 from fe3lite.scenarios import ScenarioError
+from proc_helpers import dead_pid
 
 B = 16
-
-
-def _dead_pid() -> int:
-    pid = os.fork()
-    if pid == 0:
-        os._exit(0)
-    os.waitpid(pid, 0)
-    return pid
 
 
 class Served:
@@ -52,7 +45,7 @@ def server(tmp_path_factory):
     fifo_dir = root / "fifos"
     fifo_dir.mkdir()
     # what a crashed run leaves: both FIFOs, an info file of a dead pid, and its segment
-    dead = _dead_pid()
+    dead = dead_pid()
     stale = f"{P.SHM_PREFIX}{dead}-crashed"
     C.create_segment(stale, 8192).close()
     os.mkfifo(fifo_dir / P.TO_SIM)
@@ -234,7 +227,7 @@ def test_one_agent_at_a_time(server):
 def test_connecting_to_a_missing_or_stale_directory_fails_clearly(tmp_path):
     with pytest.raises(IPCError, match="no simulator is serving"):
         RemoteSim(4, fifo_dir=str(tmp_path), timeout_s=0.2)
-    C.write_info(str(tmp_path), {"pid": _dead_pid(), "protocol": P.VERSION})
+    C.write_info(str(tmp_path), {"pid": dead_pid(), "protocol": P.VERSION})
     with pytest.raises(IPCError, match="stale FIFO directory .* is not running"):
         RemoteSim(4, fifo_dir=str(tmp_path), timeout_s=0.2)
 

@@ -9,6 +9,7 @@ from fe3lite.ipc import channel as C
 from fe3lite.ipc import protocol as P
 from fe3lite.layout import FLAGS, OBS, SCENARIO, STATE
 from fe3lite.params import PARAMS
+from proc_helpers import dead_pid
 
 
 def test_header_is_byte_exact_little_endian():
@@ -78,7 +79,7 @@ def test_recover_dir_removes_a_stale_run_and_refuses_a_live_one(tmp_path):
     d = str(tmp_path)
     os.mkfifo(tmp_path / P.TO_SIM)
     os.mkfifo(tmp_path / P.TO_AGENT)
-    dead = _dead_pid()
+    dead = dead_pid()
     name = f"{P.SHM_PREFIX}{dead}-stale"
     C.create_segment(name, 4096).close()
     C.write_info(d, {"pid": dead, "protocol": 1, "shm_name": name})
@@ -88,14 +89,6 @@ def test_recover_dir_removes_a_stale_run_and_refuses_a_live_one(tmp_path):
     C.write_info(d, {"pid": os.getppid(), "protocol": 1})          # a live process
     with pytest.raises(P.IPCError, match=f"in use by a running simulator \\(pid {os.getppid()}\\)"):
         C.recover_dir(d)
-
-
-def _dead_pid() -> int:
-    pid = os.fork()
-    if pid == 0:
-        os._exit(0)
-    os.waitpid(pid, 0)
-    return pid
 
 
 def test_protocol_doc_matches_the_code():

@@ -74,21 +74,23 @@ static void on_signal(int sig) {
     _exit(128 + sig);
 }
 
-static void logmsg(const char *fmt, ...) {
-    va_list ap;
-    va_start(ap, fmt);
+static void vlogmsg(const char *fmt, va_list ap) {
     fprintf(stderr, "fe3_peer[%d]: ", (int)getpid());
     vfprintf(stderr, fmt, ap);
     fputc('\n', stderr);
+}
+
+static void logmsg(const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vlogmsg(fmt, ap);
     va_end(ap);
 }
 
 static void die(int code, const char *fmt, ...) {
     va_list ap;
     va_start(ap, fmt);
-    fprintf(stderr, "fe3_peer[%d]: ", (int)getpid());
-    vfprintf(stderr, fmt, ap);
-    fputc('\n', stderr);
+    vlogmsg(fmt, ap);
     va_end(ap);
     exit(code); /* atexit(cleanup) runs */
 }
