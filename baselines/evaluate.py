@@ -24,14 +24,12 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 | ``flyout_invalid_count`` | episodes whose fly-out flew less than the straight distance left (see below) |
 | ``wall_s`` | wall time of the run (simulation, resolver and fly-out) |
 
-Fly-out validity: the simulator's arrival test (``_kernels._fly_vehicle``) also declares a
-vehicle arrived when its step points away from the destination, which is meant for an
-overshoot but also fires when the ownship must turn more than ~105 deg back towards its
-destination at the start of the fly-out: it is then placed on the destination at once and
-its energy, path and post-resolution separation are undercounted. Such episodes are
-detected (fly-out path < distance left at the end of the episode - 1 m), counted in
-``flyout_invalid_count`` and left out of the energy and path statistics; the exhaustive
-search never picks such an offset. With a fixed kernel the count is 0 and nothing changes.
+Fly-out validity: a fly-out that flew less than the straight distance left at the end of the
+episode (by more than ``FLYOUT_TOLERANCE_M``) would undercount energy, path and
+post-resolution separation. Such episodes are counted in ``flyout_invalid_count`` and left
+out of the energy and path statistics, and the exhaustive search never picks one. The
+simulator's arrival rule (docs/spec.md §2: "passed" only once the heading has settled on the
+direct command) makes the count 0 on every evaluation set.
 """
 
 import math

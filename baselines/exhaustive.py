@@ -7,9 +7,8 @@ resolver picks, per scenario, the *feasible* offset with the least extra energy:
 
 - feasible: resolved, no NMAC while connected, neither a loss of separation
   (``los_after``) nor an NMAC after the resolution during the fly-out, and a fly-out that
-  really flew at least the straight distance left (the kernel's arrival test can place an
-  ownship that must turn back more than ~105 deg on its destination at once, see
-  ``baselines.evaluate``; such replicas would look cheap and are excluded);
+  really flew at least the straight distance left (the safeguard of ``baselines.evaluate``:
+  a fly-out that flew less would look cheap);
 - extra energy ``dE_t`` (``energy="flyout"``, the default): measured whole-flight ownship
   energy minus the original route's energy, i.e. what the flight really cost, direct leg
   and its turn included. ``energy="termination"`` ranks by the simulator's estimate at the

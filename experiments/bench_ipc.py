@@ -39,7 +39,7 @@ import fe3lite
 from fe3lite.ipc import RemoteSim
 from fe3lite.layout import F, Phase
 
-GOAL_RATIO_4096 = 0.80      # remote >= 80 % of in-process decisions/s at B = 4096 (issue #4)
+GOAL_RATIO_4096 = 0.80      # remote >= 80 % of in-process decisions/s at B = 4096
 GOAL_PING_US = 100.0        # median ping-pong <= 100 us
 
 

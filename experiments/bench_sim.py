@@ -79,7 +79,7 @@ def bench_kernels(batch, steps, repeats, stagger, seed, backend):
     sync(backend)
     rates, seconds, cpu_ns, step_rates = [], [], [], []
     for _ in range(repeats):
-        # the step kernel alone (SPEC point 4), from a copy of the same state, then the same
+        # the step kernel alone, from a copy of the same state, then the same
         # steps with the masked auto-reset of ended rows that a training loop also runs
         snap = sim.snapshot()
         step_rates.append(timed(False)[0])

@@ -1,8 +1,8 @@
 """Resolver comparison: every resolver on every evaluation set, same scenarios, same metrics.
 
     uv run python experiments/compare.py                     # none, mvp, exhaustive; all sets
-    uv run python experiments/compare.py --ddqn runs/s0/checkpoints/final.pt \\
-        runs/s1/checkpoints/final.pt runs/s2/checkpoints/final.pt   # + DDQN over 3 seeds
+    uv run python experiments/compare.py --ddqn runs/quick-seed0/checkpoints/last.pt \\
+        runs/quick-seed1/checkpoints/last.pt runs/quick-seed2/checkpoints/last.pt   # + DDQN, 3 seeds
     uv run python experiments/compare.py --sets paper_validation --count 8 --out /tmp/cmp  # smoke
 
 Sets are ``fe3lite.evalsets`` (``--count`` overrides every set's size, taking the first N

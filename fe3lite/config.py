@@ -37,7 +37,7 @@ def _finite(obj, *names):
 
 @dataclass(frozen=True)
 class PowerConfig:
-    """Multirotor power model (shared/spec/power_model.md); defaults: DJI Phantom 4 (TM Table 1)."""
+    """Multirotor power model (docs/spec.md §6); defaults: DJI Phantom 4 (memorandum Table 1)."""
 
     mass_kg: float = 1.41
     n_rotors: int = 4
@@ -48,7 +48,7 @@ class PowerConfig:
     gravity_m_s2: float = 9.81
     kappa: float = 1.15                  # induced power factor (1 = ideal momentum theory)
     profile_mu_factor: float = 4.65      # K in (1 + K mu^2)
-    solidity: float = 0.10               # sigma [assumed, power_model.md 2.5]
+    solidity: float = 0.10               # sigma [assumed, docs/spec.md §6.3]
     blade_cd0: float = 0.012             # [assumed]
     tip_speed_m_s: float = 72.0          # Omega R [derived]
     include_profile: bool = True

@@ -126,7 +126,7 @@ _DYNAMIC = [
     Column("step_energy_j", "J", "ownship energy used during the last step (dE_s)"),
     Column("step_progress_m", "m", "reduction of the ownship's distance to destination during the step (dd_OD)"),
     Column("extra_energy_j", "J", "energy of flown path + direct leg to destination - original route energy (dE_t)"),
-    Column("reward", "-", "reward of the last step (SPEC 4.4, weights from RewardConfig)"),
+    Column("reward", "-", "reward of the last step (docs/spec.md §4.4, weights from RewardConfig)"),
 ]
 STATE = Layout(list(SCENARIO.columns) + _DYNAMIC)
 

@@ -1,10 +1,9 @@
-"""Multirotor power required (shared/spec/power_model.md): a float64 NumPy reference.
+"""Multirotor power required (docs/spec.md §6): a float64 NumPy reference.
 
 P_total = induced + parasite + climb + profile, from momentum theory with the forward-flight
 induced velocity solved by 6 Newton iterations (branch-free, as in the Taichi version in
 ``_kernels.py``, which is checked against this one). Power uses airspeed, not ground speed.
-Descent is clamped (V_n >= 0); the vortex-ring fit of power_model.md 2.3 is unverified there
-and is not implemented.
+Descent is clamped (V_n >= 0); the vortex-ring and windmill-brake states are not modelled.
 """
 
 import numpy as np

@@ -1,7 +1,7 @@
 """The one place that initialises Taichi, once per process.
 
 ``init(arch="auto")`` picks CUDA when torch sees a GPU, else the CPU. It never asks Taichi
-for ``ti.gpu``: on a machine without a GPU its OpenGL probe segfaults (shared/notes/STACK.md).
+for ``ti.gpu``: on a machine without a GPU its OpenGL probe segfaults.
 A second call with the same (or "auto") arch is a no-op; asking for a different arch once
 Taichi is up raises, because re-initialising Taichi invalidates every compiled kernel.
 """

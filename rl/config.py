@@ -136,7 +136,7 @@ def _quick_sim():
     # the non-paper presets measure the progress term in km and add an NMAC penalty (both allowed
     # by SPEC 4.4 as config). With distance in m the progress reward, 0.02 per step at 20 m/s,
     # adds up over an episode to more than the terminal reward, so holding the route into the
-    # NMAC returns more than resolving (see README, "Reward units").
+    # NMAC returns more than resolving (docs/spec.md §4.4; README, "The memorandum's protocol").
     return SimConfig(reward=RewardConfig(w_nmac=-1.0, distance_unit_m=1000.0))
 
 

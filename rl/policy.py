@@ -1,13 +1,20 @@
 """The Q-network, greedy policies over the simulator, and the checkpoint format.
 
-Checkpoint (``torch.save`` dict, written atomically by ``save_checkpoint``)::
+Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the trainer writes
+(``checkpoints/epoch_NNN.pt``, ``best.pt``, ``last.pt``) holds::
 
     {"format": "fe3lite.ddqn", "version": 1,
      "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu"},
-     "qnet": <state_dict>, "target": <state_dict>, "optimizer": <state_dict>,
-     "run_config": <dict>, "sim_config": <dict>, "progress": <dict>, "rng": <dict>}
+     "qnet": <state_dict>,
+     "run_config": <TrainConfig.to_dict(), the simulator config under "sim">,
+     "progress": {"epoch": int, "transitions": int, "updates": int}}   # best.pt: also "best": True
 
-Only "format", "version", "net" and "qnet" are needed to act; the rest is for resuming.
+``last.pt`` adds what resuming needs: ``"best"`` (the best epoch so far), ``"learner"``
+(``{"optim": Adam state, "target": target-network parameters}``), ``"egreedy"``,
+``"replay"`` (the replay buffer), ``"history"`` (the metrics rows) and ``"rng"``
+(``{"torch": ..., "cuda": [...]}``). ``save_checkpoint`` writes the minimal form (format,
+version, net, qnet, plus any extra keys given). Only "format", "version", "net" and "qnet"
+are needed to act.
 """
 
 import os

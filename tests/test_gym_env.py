@@ -321,7 +321,9 @@ def test_make_vec_builds_the_vector_env():
 
 # ------------------------------------------------------------------ SB3 and docs ------
 @pytest.mark.skipif(not HAS_SB3, reason="stable_baselines3 is not installed (dev dependency group)")
-def test_stable_baselines3_dqn_trains_and_predicts():
+def test_stable_baselines3_dqn_runs_updates_its_network_and_predicts_valid_actions():
+    """SB3 accepts the env and its DQN runs on it end to end. Not a learning test: 1,000 steps
+    of SB3's DQN do not reliably beat a random policy on this task."""
     from stable_baselines3 import DQN
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -329,8 +331,11 @@ def test_stable_baselines3_dqn_trains_and_predicts():
     sb3_check_env(env, warn=True)
     model = DQN("MlpPolicy", env, learning_starts=100, buffer_size=2_000, batch_size=32, train_freq=4,
                 target_update_interval=100, policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")
+    before = [p.detach().clone() for p in model.q_net.parameters()]
     model.learn(total_timesteps=1_000)
     assert model.num_timesteps == 1_000
+    assert model._n_updates == (1_000 - 100) // 4            # one gradient step per train_freq after learning_starts
+    assert any(not torch.equal(p0, p1) for p0, p1 in zip(before, model.q_net.parameters()))
     assert len(model.ep_info_buffer) > 0 and all(np.isfinite(e["r"]) for e in model.ep_info_buffer)
     obs, _ = env.reset(seed=123)
     action, _ = model.predict(obs, deterministic=True)

@@ -53,3 +53,63 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     for r in record["results"]:
         assert r["decisions_per_s_median"] > 0 and len(r["decisions_per_s"]) == 2
     assert record["twin"]["decisions"] > 0 and any(line.startswith("|       8 |") for line in lines)
+
+
+# ------------------------------------------------------------------ docs/spec.md ------
+SPEC = DOC.parent / "spec.md"
+POWER_COLUMNS = ("tilt", "thrust", "v_induced", "induced", "parasite", "profile", "total")
+
+
+def _power_table():
+    text = SPEC.read_text()
+    body = text.split("<!-- power-table:begin -->")[1].split("<!-- power-table:end -->")[0]
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in body.strip().splitlines()[2:]]
+    assert len(rows) >= 5 and all(len(r) == 1 + len(POWER_COLUMNS) for r in rows)
+    return rows
+
+
+def _close_to_printed(value, printed: str):
+    want = float(printed)
+    decimals = len(printed.split(".")[1]) if "." in printed else 0
+    return abs(value - want) <= max(1e-3 * abs(want), 0.5 * 10.0 ** -decimals)
+
+
+def test_spec_power_table_matches_the_power_model():
+    import math
+
+    import numpy as np
+    import torch
+
+    import fe3lite
+    from fe3lite import _kernels as K
+    from fe3lite import params as fparams
+    from fe3lite.power import power_parts
+
+    rows = _power_table()
+    speeds = [float(r[0]) for r in rows]
+    for row in rows:
+        parts = power_parts(float(row[0]))
+        for name, printed in zip(POWER_COLUMNS, row[1:]):
+            value = float(parts[name])
+            value = math.degrees(value) if name == "tilt" else value
+            assert _close_to_printed(value, printed), f"docs/spec.md §6.5, {name} at {row[0]} m/s: model {value}"
+    # the simulator's float32 kernel gives the same totals
+    prm = torch.tensor(fparams.pack(fe3lite.SimConfig()), dtype=torch.float32)
+    vh = torch.tensor(speeds, dtype=torch.float32)
+    out = torch.zeros_like(vh)
+    K.power_kernel(prm, vh, torch.zeros_like(vh), torch.zeros_like(vh), out)
+    for v, row in zip(out.tolist(), rows):
+        assert _close_to_printed(v, row[-1]), f"kernel power at {row[0]} m/s: {v} vs docs/spec.md {row[-1]}"
+    assert np.isclose(float(power_parts(20.0)["total"]) * 400 / 1000, 40.4, atol=0.05)   # "the route costs 40.4 kJ"
+
+
+def test_readme_and_docs_stand_on_their_own():
+    import re
+
+    root = DOC.parents[1]
+    files = [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+    outside = re.compile(r"\.\./shared|shared/(spec|notes|seed)|SPEC\.md|power_model\.md|STACK\.md|\bSPEC \d|"
+                         r"\bSPEC §|issue #\d")
+    found = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files
+             for i, line in enumerate(p.read_text().splitlines(), 1) if outside.search(line)]
+    assert not found, "references to material outside the repository:\n" + "\n".join(found)

@@ -1,4 +1,4 @@
-"""The multirotor power model against the reference values of shared/spec/power_model.md."""
+"""The multirotor power model against the reference values of docs/spec.md §6.5."""
 
 import math
 
@@ -11,7 +11,7 @@ from fe3lite.config import PowerConfig
 from fe3lite.layout import S
 from fe3lite.power import power_parts, power_w
 
-# power_model.md section 3, baseline table: V_h, tilt (deg), T (N), v_i (m/s), P_ind, P_par, P_prof, P_total (W).
+# docs/spec.md §6.5, baseline table: V_h, tilt (deg), T (N), v_i (m/s), P_ind, P_par, P_prof, P_total (W).
 # Written as strings: a value is checked to 1e-3 relative or to half a unit of its last printed digit.
 BASELINE = """
 0  0.00  13.83 5.586 88.85 0.00  12.41 101.3
@@ -55,7 +55,7 @@ def test_vertical_climb_values():
         p = power_parts(0.0, vz)
         assert close_to_printed(float(p["total"]), total)
         assert close_to_printed(float(p["climb"]), climb)
-        # axial climb: the closed form of the momentum equation (power_model.md 2.3)
+        # axial climb: the closed form of the momentum equation (docs/spec.md §6.5)
         vh = float(p["v_hover"])
         assert float(p["v_induced"]) == pytest.approx(-vz / 2 + math.sqrt(vz * vz / 4 + vh * vh), rel=1e-9)
 
@@ -74,7 +74,7 @@ def test_hover_identities():
 
 
 def test_thrust_times_inflow_is_parasite_plus_climb_power():
-    """T V_n = D_h V_h + (W + D_v) V_z with no acceleration (power_model.md 2.2)."""
+    """T V_n = D_h V_h + (W + D_v) V_z with no acceleration (docs/spec.md §6.2)."""
     pc = PowerConfig()
     vh, vz = np.meshgrid(np.linspace(0, 30, 16), np.linspace(0, 8, 9))
     p = power_parts(vh, vz)
@@ -99,7 +99,7 @@ def test_high_speed_induced_velocity_and_no_nan_anywhere():
 
 
 def test_turn_load_thrust_values():
-    """power_model.md 2.6: thrust at 20 m/s for yaw rates 3, 5, 10, 15 deg/s."""
+    """docs/spec.md §6.4: thrust at 20 m/s for yaw rates 3, 5, 10, 15 deg/s."""
     pc = PowerConfig(include_turn_load=True)
     for rate, want in ((0, "14.14"), (3, "14.22"), (5, "14.35"), (10, "14.97"), (15, "15.95")):
         assert close_to_printed(float(power_parts(20.0, 0.0, math.radians(rate), pc)["thrust"]), want)
