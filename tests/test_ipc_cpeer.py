@@ -1,6 +1,8 @@
-"""The protocol is language-neutral: a simulator written in C from docs/protocol.md
-(examples/c_peer/fe3_peer.c, trivial dynamics) is driven by the Python RemoteSim, through
-fe3lite.rollout.run, unchanged. Compiled here with the system C compiler; skipped without one."""
+"""The C peer (examples/c_peer/fe3_peer.c), a simulator written in C from docs/protocol.md and
+docs/spec.md, is driven by the Python RemoteSim through fe3lite.rollout.run, unchanged, and flies
+what the Taichi kernels fly: an independent implementation of the model (double precision,
+headings as angles, its own power model) checked against fe3lite.Simulator on the same scenarios
+and actions. Compiled here with the system C compiler; skipped without one."""
 
 import os
 import pathlib
@@ -18,7 +20,7 @@ import fe3lite
 from fe3lite import rollout
 from fe3lite.ipc import HandshakeRefused, PeerDied, PeerTimeout, RemoteSim
 from fe3lite.ipc import protocol as P
-from fe3lite.layout import FLAGS, OBS_DIM, SCENARIO, STATE, F, O, Phase, S
+from fe3lite.layout import FLAGS, SCENARIO, STATE, F, Phase, S
 from fe3lite.params import PARAMS
 
 SOURCE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "c_peer" / "fe3_peer.c"
@@ -43,9 +45,9 @@ class Peer:
         self.popen = subprocess.Popen([binary, self.dir], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT)
 
-    def connect(self, config=None, **kw):
+    def connect(self, config=None, batch_size=B, **kw):
         kw.setdefault("timeout_s", 5.0)
-        return RemoteSim(B, config, fifo_dir=self.dir, **kw)
+        return RemoteSim(batch_size, config, fifo_dir=self.dir, **kw)
 
     def finish(self, timeout=5.0):
         rc = self.popen.wait(timeout)
@@ -64,90 +66,99 @@ def peer(peer_binary, tmp_path):
     p.kill()
 
 
-class TrivialTwin:
-    """The C peer's dynamics in NumPy/torch float32, with the Simulator interface rollout.run uses."""
-
-    TRIVIAL_STEPS = 10
-
-    def __init__(self, batch_size):
-        self.batch_size, self.device, self.n_actions = batch_size, torch.device("cpu"), 91
-        self.state = torch.zeros(batch_size, len(STATE))
-        self.flags = torch.zeros(batch_size, len(FLAGS), dtype=torch.int32)
-        self.obs = torch.zeros(batch_size, OBS_DIM)
-
-    @property
-    def connected(self):
-        return self.flags[:, F.phase] == Phase.CONNECTED
-
-    def _obs(self, rows):
-        s = self.state.numpy()
-        o = self.obs.numpy()
-        o[rows, O.own_x] = np.clip(s[rows, S.own_x] / np.float32(4000), -1, 1)
-        o[rows, O.own_y] = np.clip(s[rows, S.own_y] / np.float32(4000), -1, 1)
-
-    def reset(self, src, mask):
-        m = mask.numpy()
-        s, f = self.state.numpy(), self.flags.numpy()
-        s[m, :len(SCENARIO)] = src.numpy()[m]
-        s[m, S.own_x], s[m, S.own_y] = s[m, S.own_x0], s[m, S.own_y0]
-        for c in (S.time_s, S.reward, S.offset_deg):
-            s[m, c] = 0
-        f[m, F.phase] = Phase.CONNECTED
-        for c in (F.terminated, F.truncated, F.steps):
-            f[m, c] = 0
-        self._obs(m)
-
-    def step(self, action):
-        s, f = self.state.numpy(), self.flags.numpy()
-        c = f[:, F.phase] == Phase.CONNECTED
-        off = (action.numpy() - 45).astype(np.float32)
-        s[c, S.own_x] = s[c, S.own_x] + off[c]
-        s[c, S.own_y] = s[c, S.own_y] + s[c, S.own_airspeed] * np.float32(1.0)
-        s[c, S.time_s] = s[c, S.time_s] + np.float32(1.0)
-        s[c, S.offset_deg] = off[c]
-        s[c, S.reward] = np.float32(-0.01) * np.abs(off[c])
-        f[c, F.steps] += 1
-        f[c, F.last_action] = action.numpy()[c]
-        self._obs(c)
-        done = c & (f[:, F.steps] >= self.TRIVIAL_STEPS)
-        f[done, F.phase] = Phase.ENDED
-        f[done, F.terminated] = 1
-
-    def flyout(self, mask=None, max_steps=None):
-        f = self.flags.numpy()
-        m = mask.numpy() & np.isin(f[:, F.phase], (Phase.ENDED, Phase.FLYOUT))
-        f[m, F.phase] = Phase.ARRIVED
+# Tolerances of the comparison: the kernels accumulate positions in float32 (tenths of a metre
+# over an episode), the C peer in float64. Discrete outcomes (phase, flags, counters) must agree
+# exactly, except that an ownship's arrival at its destination (end of a fly-out, or of a
+# scenario without conflict) may fall one substep apart: a tenth of a second, and that
+# substep's energy and path.
+TOLERANCE = {"m": 1.0, "s": 0.05, "J": 5.0, "W": 1e-3, "-": 1e-4, "deg": 1e-4, "m/s": 0.0}
+ARRIVAL_SLACK = {"time_s": 0.1, "arrival_time_s": 0.1, "own_energy_j": 15.0, "own_path_m": 2.0, "substeps": 1}
 
 
-def _policy(sim):
-    # depends on what the peer wrote into obs, so the two sides really take turns
-    return (45 + torch.round(sim.obs[:, O.own_y] * 40)).long() % 91
+def _compare(py, c, where):
+    pf, cf = py.flags.numpy(), c.flags.numpy()
+    assert np.array_equal(pf[:, F.own_arrived], cf[:, F.own_arrived]), f"{where}: flags own_arrived"
+    arrived = pf[:, F.own_arrived] != 0
+    for k, name in enumerate(FLAGS.names):
+        slack = np.where(arrived, ARRIVAL_SLACK.get(name, 0), 0)
+        assert np.all(np.abs(pf[:, k] - cf[:, k]) <= slack), f"{where}: flags {name}: {pf[:, k]} vs {cf[:, k]}"
+    ps, cs = py.state.numpy().astype(np.float64), c.state.numpy().astype(np.float64)
+    n_scen = len(SCENARIO)
+    assert np.array_equal(ps[:, :n_scen], cs[:, :n_scen]), f"{where}: the scenario columns differ"
+    for k, col in enumerate(STATE.columns):
+        a, b = ps[:, k], cs[:, k]
+        tol = TOLERANCE[col.unit] + np.where(arrived, ARRIVAL_SLACK.get(col.name, 0.0), 0.0)
+        if col.name == "extra_energy_j":     # dE_t at the end of the episode uses the flown energy
+            tol = tol + np.where(arrived, ARRIVAL_SLACK["own_energy_j"], 0.0)
+        diff = np.where(np.isinf(a) & (a == b), 0.0, np.abs(a - b))
+        i = int(np.argmax(diff - tol))
+        assert np.all(diff <= tol), (f"{where}: state {col.name}: Taichi {a[i]} vs C {b[i]} (row {i}, "
+                                     f"tolerance {tol[i]} {col.unit})")
+    assert np.abs(py.obs.numpy() - c.obs.numpy()).max() <= 1e-3, f"{where}: obs"
 
 
-def _record(log):
-    return lambda kind, sim, rows: log.append((kind, sim.state.clone(), sim.flags.clone(), sim.obs.clone()))
+def _held_offsets(sim):
+    """A policy that reads only the scenario (not the observation, whose float32 noise would make the
+    two simulators' choices diverge): a per-scenario offset in [-30, 30] deg held 40 s, then straight."""
+    offset = torch.remainder(torch.round(sim.state[:, S.intr_x0]), 61).long() - 30
+    return torch.where(sim.flags[:, F.steps] < 40, 45 + offset, torch.full_like(offset, 45))
 
 
-def test_c_peer_serves_a_rollout_that_matches_its_twin_bit_for_bit(peer):
-    scen = fe3lite.generate("paper", 20, seed=3, params={"side": "both"})
-    remote_log, twin_log = [], []
+SCENARIO_PARAMS = {"side": "both", "wind_speed_m_s": [0, 8], "crossing_time_offset_s": [-5, 5],
+                   "own_speed_m_s": [12, 20], "altitude_offset_m": [-10, 40]}
+
+
+def test_c_peer_flies_the_taichi_kernels_trajectories(peer):
+    n = 32
+    scen = fe3lite.generate("paper", n, seed=11, params=SCENARIO_PARAMS)
+    py = fe3lite.Simulator(n)
+    with peer.connect(batch_size=n) as c:
+        assert int(c.params[PARAMS.index("n_actions")]) == 91          # written by the C peer
+        py.reset(scen)
+        c.reset(scen)
+        _compare(py, c, "after reset")
+        phases = set(py.flags[:, F.phase].tolist())
+        assert Phase.CONNECTED in phases and Phase.NO_CONFLICT in phases   # altitude offsets >= 30.48 m
+        t = 0
+        while py.connected.any():
+            a = _held_offsets(py)
+            py.step(a)
+            c.step(a)
+            t += 1
+            _compare(py, c, f"after step {t}")
+        ended = py.flags[:, F.phase] == Phase.ENDED
+        py.flyout(ended)
+        c.flyout(ended)
+        _compare(py, c, "after fly-out")
+        assert 0 < int(py.column("resolved").sum()) and 0 < int(py.column("nmac").sum())
+    assert peer.finish()[0] == 0
+
+
+def test_c_peer_serves_a_rollout_with_the_simulators_outcomes(peer):
+    scen = fe3lite.generate("paper", 20, seed=3, params=SCENARIO_PARAMS)
     with peer.connect() as sim:
-        assert int(sim.params[PARAMS.index("n_actions")]) == 91 and sim.params[0] == 0   # written by the C peer
-        out = rollout.run(sim, scen, _policy, on_event=_record(remote_log))
+        out = rollout.run(sim, scen, _held_offsets)
         bad = torch.full((B,), 45)
         bad[5] = -1
         with pytest.raises(ValueError, match=r"action\[5\] = -1 is out of range: must be an index in 0..90"):
             sim.step(bad)
         sim.ping()
     rc, log = peer.finish()
-    twin_out = rollout.run(TrivialTwin(B), scen, _policy, on_event=_record(twin_log))
-    assert len(remote_log) == len(twin_log) > 20
-    for (k1, s1, f1, o1), (k2, s2, f2, o2) in zip(remote_log, twin_log):
-        assert k1 == k2 and torch.equal(f1, f2) and torch.equal(o1, o2)
-        assert torch.equal(s1, s2)
-    assert (out["steps"] == 10).all() and (out["phase"] == Phase.ARRIVED).all()
-    for k in out.columns:
-        assert (out[k] == twin_out[k]).all(), k
+    want = rollout.run(fe3lite.Simulator(B), scen, _held_offsets)
+    for k in ("phase", "terminated", "truncated", "resolved", "nmac", "connect_time_s"):
+        assert np.array_equal(out[k], want[k]), k
+    # A resolution is declared when the predicted miss distance of the direct leg reaches R; the
+    # kernels' float32 positions (a few centimetres off) can put that one decision step apart
+    # from the C peer's: 12 of 500 paper scenarios under MVP, 7 of 500 with these held offsets.
+    # Such rows may differ in what follows; every other row must agree.
+    steps_apart = out["steps"] != want["steps"]
+    assert np.all(np.abs(out["steps"] - want["steps"]) <= 1) and steps_apart.sum() <= 2
+    same = ~steps_apart
+    for k in ("los_after", "nmac_after"):
+        assert np.array_equal(out[k][same], want[k][same]), k
+    for k in ("end_time_s", "end_tc_s", "min_sep_connected_m", "min_sep_after_m"):
+        assert np.allclose(out[k][same], want[k][same], atol=1.0), k
+    assert np.allclose(out["own_energy_j"][same], want["own_energy_j"][same], atol=20.0)
     assert rc == 0, log
     assert os.listdir(peer.dir) == []
 
@@ -215,7 +226,8 @@ def test_hung_peer_times_out_and_a_new_peer_recovers_its_directory(peer, peer_bi
         with again.connect() as sim2:
             sim2.reset(fe3lite.generate("paper", B, seed=2))
             sim2.step(torch.full((B,), 46))
-            assert (sim2.column("own_x") == sim2.column("own_x0") + 1).all()
+            assert (sim2.column("steps") == 1).all()
+            assert (sim2.column("offset_deg") == sim2.column("mirror")).all()     # +1 deg, mirrored
         rc, log = again.finish()
         assert rc == 0 and "recovered stale FIFO directory" in log
         assert os.listdir(peer.dir) == []
@@ -237,7 +249,6 @@ def test_an_interrupted_request_does_not_desynchronise_the_session(peer, monkeyp
     with pytest.raises(KeyboardInterrupt):
         sim.step(torch.full((B,), 47))
     sim.step(torch.full((B,), 47))                # reads the owed DONE first, then its own
-    assert (sim.column("steps") == 2).all()
-    assert (sim.column("own_x") == sim.column("own_x0") + 4).all()
+    assert (sim.column("steps") == 2).all() and (sim.column("agent_time_s") == 2.0).all()
     sim.close()
     assert peer.finish()[0] == 0

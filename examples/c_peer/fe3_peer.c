@@ -1,22 +1,27 @@
 /*
- * fe3_peer.c - a minimal simulator that speaks the fe3lite process-separated protocol,
- * version 1 (docs/protocol.md), on the CPU path (POSIX shared memory), with trivial dynamics.
+ * fe3_peer.c - a simulator written in C that speaks the fe3lite process-separated protocol,
+ * version 1 (docs/protocol.md), on the CPU path (POSIX shared memory), and flies the model of
+ * docs/spec.md with its default configuration.
  *
- * It is the proof that the protocol is language-neutral: written from docs/protocol.md alone,
- * it takes the simulator's side and is driven by the Python agent (fe3lite.ipc.RemoteSim).
+ * It shows that the protocol is language-neutral (written from docs/protocol.md, it takes the
+ * simulator's side and is driven by the Python agent, fe3lite.ipc.RemoteSim), and it is an
+ * independent implementation of the model, written from docs/spec.md, not from the Taichi
+ * kernels: double precision instead of float32, headings as angles instead of unit vectors,
+ * its own power model. tests/test_ipc_cpeer.py flies the same scenarios and actions through
+ * it and through fe3lite.Simulator and compares the trajectories and the outcomes.
  *
- *   build:  cc -std=c11 -O2 -Wall -Wextra -o fe3_peer fe3_peer.c -lrt
+ *   build:  cc -std=c11 -O2 -Wall -Wextra -o fe3_peer fe3_peer.c -lrt -lm
  *   run:    ./fe3_peer FIFO_DIR          (then: RemoteSim(B, fifo_dir=FIFO_DIR))
  *
- * Dynamics ("trivial", not physics), per row i, with dt = params[decision_dt]:
- *   RESET  (mask[i]):  state[i, 0:16] = scenarios[i]; own_x, own_y = own_x0, own_y0;
- *                      time_s = reward = offset_deg = 0; phase = CONNECTED; terminated =
- *                      truncated = steps = 0; obs own_x/own_y = clip(own_x/4000, own_y/4000)
- *   STEP   (phase == CONNECTED): off = action[i] - center; own_x += off; own_y += own_airspeed*dt;
- *                      time_s += dt; steps += 1; offset_deg = off; reward = -0.01*|off|;
- *                      obs as above; after TRIVIAL_STEPS steps: phase = ENDED, terminated = 1
- *   FLYOUT (mask[i], phase ENDED or FLYOUT): phase = ARRIVED
- * All arithmetic in float32, so a NumPy float32 twin reproduces it bit for bit.
+ * What it models (docs/spec.md sections): the paper family's kinematics at 1 s decisions and
+ * 0.1 s substeps with the 150 deg/s heading-rate limit and wind crab (2), arrival, NMAC at
+ * every substep, state-based detection, connection, resolution, truncation, fly-out (3), the
+ * Table-2 observation with mirroring (4.1-4.3), the reward of Table 3 with energy in kJ and
+ * distance in m (4.4), and the Phantom 4 power in level flight (6). It keeps its own double-
+ * precision state per row and writes the float32 buffers after every request; of the agent's
+ * edits it reads back only the phase of each row (e.g. EMPTY), not the state. Limits: the default SimConfig only (the `config`
+ * line of HELLO is not read; 91 actions), level flight, no turn load, and RESET validation
+ * checks that the scenario values are finite, not their ranges.
  *
  * Faults: the agent dying is noticed within 50 ms (pipe hang-up, or its pid gone); the
  * segment, the FIFOs and server.info are removed on every exit path (atexit, SIGTERM/SIGINT/
@@ -24,6 +29,7 @@
  */
 #define _POSIX_C_SOURCE 200809L
 #define _DEFAULT_SOURCE
+#define _XOPEN_SOURCE 700
 #include <errno.h>
 #include <fcntl.h>
 #include <math.h>
@@ -45,12 +51,12 @@
 #define HEADER_SIZE 20
 #define MAX_BODY (1u << 20)
 #define POLL_SLICE_MS 50
-#define TRIVIAL_STEPS 10
 
 enum { HELLO = 1, WELCOME = 2, REFUSE = 3, RESET = 4, STEP = 5, FLYOUT = 6, PING = 7, SHUTDOWN = 8,
        DONE = 9, ERROR = 10 };
 enum { FLAG_VALIDATE = 1 };
-enum { PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_ARRIVED = 5 };
+enum { PHASE_APPROACH = 1, PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_ARRIVED = 5,
+       PHASE_NO_CONFLICT = 6 };
 enum { EXIT_OK = 0, EXIT_STARTUP = 2, EXIT_PEER = 3, EXIT_HANDSHAKE = 4 };
 
 /* ------------------------------------------------------------------ files, cleanup --- */
@@ -284,6 +290,358 @@ static buf_t *need_buf(uint32_t seq, const char *name, const char *dtype, int nd
     return b;
 }
 
+/* ------------------------------------------------------------------ the model --- */
+/* docs/spec.md, default SimConfig: written from the spec, in double precision, with headings
+ * as angles (rad, clockwise from north) where the Taichi kernels use float32 unit vectors. */
+#define DEG (M_PI / 180.0)
+#define SUBSTEP_S 0.1
+#define N_SUBSTEPS 10
+#define DECISION_S 1.0
+#define MAX_TURN_RAD (150.0 * DEG * SUBSTEP_S) /* 150 deg/s over one substep */
+#define NMAC_R_M 152.4
+#define NMAC_H_M 30.48
+#define BROADCAST_M 6000.0
+#define LOOKAHEAD_S 180.0
+#define AGENT_LIMIT_S 300.0
+#define SIM_LIMIT_S 4100.0
+#define TIME_SLACK_S 1e-3
+#define EPS_V2 1e-6
+#define EPS_DIST_M 1e-6
+#define N_ACTIONS 91
+#define CENTER_ACTION 45
+/* reward, memorandum Table 3 with energy in kJ and distance in m (docs/spec.md 4.4) */
+#define W_ENERGY (-0.002)
+#define W_PROGRESS 0.001
+#define TERMINAL_BASE 0.75
+#define W_LATE (-0.5)
+#define LATE_S 60.0
+#define W_EXTRA (-0.001)
+#define ENERGY_UNIT_J 1000.0
+
+/* Power required in level flight at horizontal airspeed vh (docs/spec.md 6.2, Phantom 4 of 6.3). */
+static double power_level_w(double vh) {
+    const double m = 1.41, g = 9.81, rho = 1.225, fx = 0.012, radius = 0.12, n_rot = 4.0;
+    const double kappa = 1.15, k_mu = 4.65, sigma = 0.10, cd0 = 0.012, tip = 72.0;
+    double weight = m * g, drag = 0.5 * rho * fx * vh * vh;
+    double thrust = hypot(drag, weight), tilt = atan2(drag, weight);
+    double vn = fmax(vh * sin(tilt), 0.0), vt = vh * cos(tilt);
+    double area = n_rot * M_PI * radius * radius;
+    double v_hover = sqrt(thrust / (2.0 * rho * area)), vi = v_hover;
+    for (int k = 0; k < 6; k++) {
+        double a = vn + vi, q = a * a + vt * vt;
+        double f = vi * vi * q - pow(v_hover, 4), fp = 2.0 * vi * q + 2.0 * vi * vi * a;
+        vi = fmax(vi - f / fp, 1e-4);
+    }
+    double mu = vt / tip;
+    double profile = n_rot * sigma * cd0 / 8.0 * rho * M_PI * radius * radius * pow(tip, 3) * (1.0 + k_mu * mu * mu);
+    return fmax(kappa * thrust * vi + drag * vh + profile, profile);
+}
+
+typedef struct {
+    double ox, oy, opsi, oxd, oyd, va_o, alt_o;     /* ownship */
+    double ix, iy, ipsi, ixd, iyd, va_i, alt_i;     /* intruder */
+    double wx, wy, cpx, cpy, route_psi, mirror;
+    double p_w, route_e, intr_leave_t;
+    long n_sub;                                     /* time = n_sub * SUBSTEP_S */
+    double energy, path, agent_t, offset_deg, arrival_t;
+    double range, tcpa, dcpa, tin, tout, tc;
+    double connect_t, connect_tc, min_sep_conn, min_sep_after, end_t, end_tc;
+    double step_e, step_prog, extra_e, reward;
+    int phase, term, trunc, resolved, nmac, own_arr, intr_arr, steps, last_action, los_after, nmac_after;
+    int decisions_total;
+} row_t;
+
+static double course_of(double dx, double dy) { return atan2(dx, dy); }
+static double wrap(double a) { while (a > M_PI) a -= 2 * M_PI; while (a <= -M_PI) a += 2 * M_PI; return a; }
+static double now_s(const row_t *r) { return (double)r->n_sub * SUBSTEP_S; }
+static int vertical_overlap(const row_t *r) { return fabs(r->alt_i - r->alt_o) < NMAC_H_M; }
+
+/* heading whose air velocity plus the wind tracks the course chi (docs/spec.md 2, wind crab) */
+static double crab(double chi, double va, double wx, double wy) {
+    double nx = cos(chi), ny = -sin(chi); /* unit vector to the right of the course */
+    double s = fmax(-1.0, fmin(1.0, -(wx * nx + wy * ny) / va));
+    return chi + asin(s);
+}
+
+static void own_velocity(const row_t *r, double *vx, double *vy) {
+    *vx = r->own_arr ? 0.0 : r->va_o * sin(r->opsi) + r->wx;
+    *vy = r->own_arr ? 0.0 : r->va_o * cos(r->opsi) + r->wy;
+}
+
+static void intr_velocity(const row_t *r, double *vx, double *vy) {
+    *vx = r->intr_arr ? 0.0 : r->va_i * sin(r->ipsi) + r->wx;
+    *vy = r->intr_arr ? 0.0 : r->va_i * cos(r->ipsi) + r->wy;
+}
+
+/* The direct leg from here: ground velocity and time to the destination. */
+static void direct_leg(const row_t *r, double *vx, double *vy, double *t) {
+    double dx = r->oxd - r->ox, dy = r->oyd - r->oy, d = hypot(dx, dy);
+    *vx = *vy = *t = 0.0;
+    if (d > EPS_DIST_M) {
+        double psi = crab(course_of(dx, dy), r->va_o, r->wx, r->wy);
+        *vx = r->va_o * sin(psi) + r->wx;
+        *vy = r->va_o * cos(psi) + r->wy;
+        *t = d / ((*vx * dx + *vy * dy) / d);
+    }
+}
+
+/* State-based detection (docs/spec.md 3). Returns 1 when a conflict is predicted. */
+static int detect(row_t *r) {
+    double ovx, ovy, ivx, ivy;
+    own_velocity(r, &ovx, &ovy);
+    intr_velocity(r, &ivx, &ivy);
+    double rx = r->ix - r->ox, ry = r->iy - r->oy, vx = ivx - ovx, vy = ivy - ovy, vv = vx * vx + vy * vy;
+    double tcpa = vv > EPS_V2 ? -(rx * vx + ry * vy) / vv : 0.0;
+    double mx = rx + vx * tcpa, my = ry + vy * tcpa, d2 = mx * mx + my * my;
+    double tin = INFINITY, tout = -INFINITY;
+    if (d2 < NMAC_R_M * NMAC_R_M) {
+        if (vv > EPS_V2) {
+            double half = sqrt(NMAC_R_M * NMAC_R_M - d2) / sqrt(vv);
+            tin = tcpa - half;
+            tout = tcpa + half;
+        } else {
+            tin = -INFINITY;
+            tout = INFINITY;
+        }
+    }
+    if (!vertical_overlap(r)) { tin = INFINITY; tout = -INFINITY; } /* level flight: never overlaps */
+    int conflict = rx * rx + ry * ry <= BROADCAST_M * BROADCAST_M && tin <= tout && tout > 0.0 && tin <= LOOKAHEAD_S;
+    if (r->intr_arr) { conflict = 0; tin = INFINITY; tout = -INFINITY; }
+    r->range = hypot(rx, ry);
+    r->tcpa = tcpa;
+    r->dcpa = sqrt(d2);
+    r->tin = tin;
+    r->tout = tout;
+    r->tc = conflict ? fmax(tin, 0.0) : LOOKAHEAD_S;
+    return conflict;
+}
+
+/* "Resolved": flying direct from here keeps the predicted distance >= R until the ownship
+ * arrives or the intruder leaves (docs/spec.md 3). */
+static int line_of_sight_clear(const row_t *r) {
+    if (r->intr_arr || !vertical_overlap(r)) return 1;
+    double gvx, gvy, t_own, ivx, ivy;
+    direct_leg(r, &gvx, &gvy, &t_own);
+    intr_velocity(r, &ivx, &ivy);
+    double horizon = fmin(t_own, r->intr_leave_t - now_s(r));
+    double rx = r->ix - r->ox, ry = r->iy - r->oy, vx = ivx - gvx, vy = ivy - gvy, vv = vx * vx + vy * vy;
+    double ts = vv > EPS_V2 ? fmin(fmax(-(rx * vx + ry * vy) / vv, 0.0), horizon) : 0.0;
+    double mx = rx + vx * ts, my = ry + vy * ts;
+    return mx * mx + my * my >= NMAC_R_M * NMAC_R_M;
+}
+
+/* Move (x, y) by (dx, dy); flying direct, arrive when the destination is within this move, or
+ * behind it once the heading has settled. Returns the fraction of the substep flown. */
+static double move(double *x, double *y, double dx, double dy, double xd, double yd, int direct, int settled,
+                   int *arrived) {
+    double ex = xd - *x, ey = yd - *y, step2 = dx * dx + dy * dy;
+    if (direct && (ex * ex + ey * ey <= step2 || (settled && ex * dx + ey * dy <= 0.0))) {
+        *x = xd; *y = yd; *arrived = 1;
+        return fmin(sqrt((ex * ex + ey * ey) / step2), 1.0);
+    }
+    *x += dx; *y += dy;
+    return 1.0;
+}
+
+/* One decision step: the ownship flies direct (own_direct) or towards the course cmd_chi
+ * (crabbed); the intruder holds its heading. Returns the ownship energy (J); *nmac, *min_r2. */
+static double advance(row_t *r, int own_direct, double cmd_chi, int stop_on_nmac, int *nmac, double *min_r2) {
+    double cmd = r->opsi, energy = 0.0;
+    if (own_direct) {
+        double dx = r->oxd - r->ox, dy = r->oyd - r->oy;
+        if (hypot(dx, dy) > EPS_DIST_M) cmd = crab(course_of(dx, dy), r->va_o, r->wx, r->wy);
+    } else {
+        cmd = crab(cmd_chi, r->va_o, r->wx, r->wy);
+    }
+    int settled = 0;
+    *nmac = 0;
+    *min_r2 = INFINITY;
+    for (int k = 0; k < N_SUBSTEPS; k++) {
+        if (!r->own_arr) {
+            double turn = wrap(cmd - r->opsi);
+            if (settled || fabs(turn) <= MAX_TURN_RAD) { r->opsi = cmd; settled = 1; }
+            else r->opsi += turn > 0 ? MAX_TURN_RAD : -MAX_TURN_RAD;
+            double dx = (r->va_o * sin(r->opsi) + r->wx) * SUBSTEP_S, dy = (r->va_o * cos(r->opsi) + r->wy) * SUBSTEP_S;
+            int arrived = 0;
+            double frac = move(&r->ox, &r->oy, dx, dy, r->oxd, r->oyd, own_direct, settled, &arrived);
+            energy += r->p_w * SUBSTEP_S * frac;
+            r->path += hypot(dx, dy) * frac;
+            if (arrived) { r->own_arr = 1; r->arrival_t = ((double)r->n_sub + frac) * SUBSTEP_S; }
+        }
+        if (!r->intr_arr) {
+            double dx = (r->va_i * sin(r->ipsi) + r->wx) * SUBSTEP_S, dy = (r->va_i * cos(r->ipsi) + r->wy) * SUBSTEP_S;
+            move(&r->ix, &r->iy, dx, dy, r->ixd, r->iyd, 1, 1, &r->intr_arr);
+        }
+        r->n_sub++;
+        if (!r->intr_arr) {
+            double rx = r->ix - r->ox, ry = r->iy - r->oy, r2 = rx * rx + ry * ry;
+            *min_r2 = fmin(*min_r2, r2);
+            if (r2 < NMAC_R_M * NMAC_R_M && vertical_overlap(r)) {
+                *nmac = 1;
+                if (stop_on_nmac) break;
+            }
+        }
+        if (r->own_arr && !stop_on_nmac) break;
+    }
+    r->energy += energy;
+    return energy;
+}
+
+static void reset_row(row_t *r, const float *sc) { /* sc: the 16 values of SCENARIO_NAMES */
+    int decisions = r->decisions_total;
+    memset(r, 0, sizeof *r);
+    r->decisions_total = decisions;
+    r->ox = sc[0]; r->oy = sc[1]; r->oxd = sc[2]; r->oyd = sc[3]; r->va_o = sc[4]; r->alt_o = sc[5];
+    r->ix = sc[6]; r->iy = sc[7]; r->ixd = sc[8]; r->iyd = sc[9]; r->va_i = sc[10]; r->alt_i = sc[11];
+    r->wx = sc[12]; r->wy = sc[13]; r->cpx = sc[14]; r->cpy = sc[15];
+    double ux = r->oxd - r->ox, uy = r->oyd - r->oy, route = hypot(ux, uy);
+    double jx = r->ixd - r->ix, jy = r->iyd - r->iy, route_i = hypot(jx, jy);
+    r->route_psi = course_of(ux, uy);
+    /* the intruder's route points to the right of the ownship's: it comes from the left */
+    r->mirror = (jx * uy - jy * ux) > 0.0 ? -1.0 : 1.0;
+    r->opsi = crab(r->route_psi, r->va_o, r->wx, r->wy);
+    r->ipsi = crab(course_of(jx, jy), r->va_i, r->wx, r->wy);
+    r->p_w = power_level_w(r->va_o);
+    double gs_o = ((r->va_o * sin(r->opsi) + r->wx) * ux + (r->va_o * cos(r->opsi) + r->wy) * uy) / route;
+    double gs_i = ((r->va_i * sin(r->ipsi) + r->wx) * jx + (r->va_i * cos(r->ipsi) + r->wy) * jy) / route_i;
+    r->route_e = r->p_w * route / gs_o;
+    r->intr_leave_t = route_i / gs_i;
+    r->min_sep_conn = r->min_sep_after = INFINITY;
+    r->arrival_t = r->end_t = r->connect_t = -1.0;
+    r->last_action = -1;
+    r->phase = PHASE_APPROACH;
+    for (;;) {
+        if (detect(r)) {
+            r->phase = PHASE_CONNECTED;
+            r->connect_t = now_s(r);
+            r->connect_tc = r->tc;
+            r->min_sep_conn = r->range;
+            return;
+        }
+        if (r->own_arr || now_s(r) >= SIM_LIMIT_S) { r->phase = PHASE_NO_CONFLICT; return; }
+        int nmac;
+        double min_r2;
+        advance(r, 1, 0.0, 0, &nmac, &min_r2);
+    }
+}
+
+static void step_row(row_t *r, int action) {
+    double off_deg = r->mirror * (double)(action - CENTER_ACTION);
+    double d0 = hypot(r->oxd - r->ox, r->oyd - r->oy);
+    int nmac;
+    double min_r2;
+    double e = advance(r, 0, r->route_psi + off_deg * DEG, 1, &nmac, &min_r2);
+    double d1 = hypot(r->oxd - r->ox, r->oyd - r->oy);
+    r->steps++;
+    r->decisions_total++;
+    r->last_action = action;
+    r->offset_deg = off_deg;
+    r->agent_t = r->steps * DECISION_S;
+    if (min_r2 < INFINITY) r->min_sep_conn = fmin(r->min_sep_conn, sqrt(min_r2));
+    detect(r);
+    r->term = r->resolved = 0;
+    double tc_end = r->tc;
+    if (nmac) { r->term = 1; tc_end = 0.0; }
+    else if (line_of_sight_clear(r)) { r->term = 1; r->resolved = 1; }
+    r->trunc = !r->term && (r->agent_t >= AGENT_LIMIT_S - TIME_SLACK_S || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S);
+    r->nmac = nmac;
+    r->reward = W_ENERGY * e / ENERGY_UNIT_J + W_PROGRESS * (d0 - d1);
+    r->extra_e = 0.0;
+    if (r->term || r->trunc) {
+        double vx, vy, t_direct;
+        direct_leg(r, &vx, &vy, &t_direct);
+        r->extra_e = r->energy + r->p_w * t_direct - r->route_e;
+        r->phase = PHASE_ENDED;
+        r->end_t = now_s(r);
+        r->end_tc = tc_end;
+    }
+    if (r->term)
+        r->reward += TERMINAL_BASE + (tc_end < LATE_S ? W_LATE : 0.0) + W_EXTRA * r->extra_e / ENERGY_UNIT_J;
+    r->step_e = e;
+    r->step_prog = d0 - d1;
+}
+
+static void flyout_row(row_t *r, unsigned long max_steps) {
+    r->phase = PHASE_FLYOUT;
+    for (unsigned long n = 0; (max_steps == 0 || n < max_steps) && !r->own_arr && now_s(r) < SIM_LIMIT_S - TIME_SLACK_S; n++) {
+        int nmac;
+        double min_r2;
+        advance(r, 1, 0.0, 0, &nmac, &min_r2);
+        if (min_r2 < INFINITY) {
+            r->min_sep_after = fmin(r->min_sep_after, sqrt(min_r2));
+            if (min_r2 < NMAC_R_M * NMAC_R_M && vertical_overlap(r)) r->los_after = 1;
+        }
+        if (nmac) r->nmac_after = 1;
+    }
+    if (r->own_arr || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S) r->phase = PHASE_ARRIVED;
+    detect(r);
+}
+
+/* The Table-2 observation (docs/spec.md 4.1): route frame, mirrored, scaled to [-1, 1]. */
+static void observe(const row_t *r, float *o, const int *oc) {
+    static const double lo[10] = {0, 0, -4000, -4000, -4200, -4200, -4200, -4200, -40, -40};
+    static const double hi[10] = {4100, 180, 4000, 4000, 4200, 4200, 4200, 4200, 40, 40};
+    double ux = sin(r->route_psi), uy = cos(r->route_psi), nx = uy, ny = -ux, m = r->mirror;
+    double ovx, ovy, ivx, ivy;
+    own_velocity(r, &ovx, &ovy);
+    intr_velocity(r, &ivx, &ivy);
+    double px = r->ox - r->cpx, py = r->oy - r->cpy, t = fmax(r->tcpa, 0.0);
+    double cx = px + ovx * t, cy = py + ovy * t, rx = r->ix - r->ox, ry = r->iy - r->oy;
+    double vx = ivx - ovx, vy = ivy - ovy;
+    double f[10] = {now_s(r), r->tc, m * (px * nx + py * ny), px * ux + py * uy, m * (cx * nx + cy * ny),
+                    cx * ux + cy * uy, m * (rx * nx + ry * ny), rx * ux + ry * uy, m * (vx * nx + vy * ny),
+                    vx * ux + vy * uy};
+    for (int k = 0; k < 10; k++) o[oc[k]] = (float)fmax(-1.0, fmin(1.0, 2.0 * (f[k] - lo[k]) / (hi[k] - lo[k]) - 1.0));
+}
+
+/* The columns the model writes, found by name in HELLO: (name, value of row r). */
+#define STATE_OUT(X) \
+    X(route_ux, sin(r->route_psi)) X(route_uy, cos(r->route_psi)) X(mirror, r->mirror) \
+    X(own_power_w, r->p_w) X(route_energy_j, r->route_e) X(intr_arrival_time_s, r->intr_leave_t) \
+    X(own_x, r->ox) X(own_y, r->oy) X(own_hx, sin(r->opsi)) X(own_hy, cos(r->opsi)) \
+    X(intr_x, r->ix) X(intr_y, r->iy) X(intr_hx, sin(r->ipsi)) X(intr_hy, cos(r->ipsi)) \
+    X(time_s, now_s(r)) X(agent_time_s, r->agent_t) X(own_energy_j, r->energy) \
+    X(dist_to_dest_m, hypot(r->oxd - r->ox, r->oyd - r->oy)) X(own_path_m, r->path) X(offset_deg, r->offset_deg) \
+    X(range_m, r->range) X(t_cpa_s, r->tcpa) X(d_cpa_m, r->dcpa) X(t_in_s, r->tin) X(t_out_s, r->tout) \
+    X(time_to_conflict_s, r->tc) X(connect_time_s, r->connect_t) X(connect_tc_s, r->connect_tc) \
+    X(min_sep_connected_m, r->min_sep_conn) X(min_sep_after_m, r->min_sep_after) X(end_time_s, r->end_t) \
+    X(end_tc_s, r->end_tc) X(arrival_time_s, r->arrival_t) X(step_energy_j, r->step_e) \
+    X(step_progress_m, r->step_prog) X(extra_energy_j, r->extra_e) X(reward, r->reward)
+#define FLAGS_OUT(X) \
+    X(phase, r->phase) X(terminated, r->term) X(truncated, r->trunc) X(resolved, r->resolved) X(nmac, r->nmac) \
+    X(own_arrived, r->own_arr) X(intr_arrived, r->intr_arr) X(steps, r->steps) X(substeps, (int32_t)r->n_sub) \
+    X(last_action, r->last_action) X(los_after, r->los_after) X(nmac_after, r->nmac_after) \
+    X(decisions_total, r->decisions_total)
+#define COUNT(name, expr) +1
+enum { N_STATE_OUT = 0 STATE_OUT(COUNT), N_FLAGS_OUT = 0 FLAGS_OUT(COUNT) };
+static const char *SCENARIO_NAMES[16] = {"own_x0", "own_y0", "own_xd", "own_yd", "own_airspeed", "own_alt",
+                                         "intr_x0", "intr_y0", "intr_xd", "intr_yd", "intr_airspeed", "intr_alt",
+                                         "wind_x", "wind_y", "cp_x", "cp_y"};
+static const char *OBS_NAMES[10] = {"sim_time", "time_to_conflict", "own_x", "own_y", "conflict_x", "conflict_y",
+                                    "rel_x", "rel_y", "rel_vx", "rel_vy"};
+static int g_state_out[N_STATE_OUT], g_flags_out[N_FLAGS_OUT], g_scen_in[16], g_obs_out[10];
+
+static void find_columns(uint32_t seq) {
+    int k = 0;
+#define FIND_S(name, expr) g_state_out[k++] = need_col(seq, "state", #name);
+    STATE_OUT(FIND_S)
+    k = 0;
+#define FIND_F(name, expr) g_flags_out[k++] = need_col(seq, "flags", #name);
+    FLAGS_OUT(FIND_F)
+    for (k = 0; k < 16; k++) g_scen_in[k] = need_col(seq, "scenarios", SCENARIO_NAMES[k]);
+    for (k = 0; k < 10; k++) g_obs_out[k] = need_col(seq, "obs", OBS_NAMES[k]);
+}
+
+static void write_row(const row_t *r, float *s, int32_t *f, float *o) {
+    int k = 0;
+#define PUT_S(name, expr) s[g_state_out[k++]] = (float)(expr);
+    STATE_OUT(PUT_S)
+    k = 0;
+#define PUT_F(name, expr) f[g_flags_out[k++]] = (int32_t)(expr);
+    FLAGS_OUT(PUT_F)
+    observe(r, o, g_obs_out);
+}
+
 /* ------------------------------------------------------------------------ main --- */
 int main(int argc, char **argv) {
     if (argc != 2) { fprintf(stderr, "usage: %s FIFO_DIR\n", argv[0]); return EXIT_STARTUP; }
@@ -369,17 +727,11 @@ int main(int argc, char **argv) {
             refuse(hello_seq, "layout mismatch: state column %lu is '%s', scenarios column %lu is '%s'", k,
                    b ? b : "(none)", k, a ? a : "(none)");
     }
-    int s_own_x0 = need_col(hello_seq, "state", "own_x0"), s_own_y0 = need_col(hello_seq, "state", "own_y0");
-    int s_air = need_col(hello_seq, "state", "own_airspeed");
-    int s_x = need_col(hello_seq, "state", "own_x"), s_y = need_col(hello_seq, "state", "own_y");
-    int s_t = need_col(hello_seq, "state", "time_s"), s_r = need_col(hello_seq, "state", "reward");
-    int s_off = need_col(hello_seq, "state", "offset_deg");
-    int f_ph = need_col(hello_seq, "flags", "phase"), f_term = need_col(hello_seq, "flags", "terminated");
-    int f_trunc = need_col(hello_seq, "flags", "truncated"), f_steps = need_col(hello_seq, "flags", "steps");
-    int f_last = need_col(hello_seq, "flags", "last_action");
-    int o_x = need_col(hello_seq, "obs", "own_x"), o_y = need_col(hello_seq, "obs", "own_y");
+    find_columns(hello_seq);
     int p_dt = need_col(hello_seq, "params", "decision_dt"), p_na = need_col(hello_seq, "params", "n_actions");
     int p_c = need_col(hello_seq, "params", "center_action");
+    row_t *rows = calloc(B, sizeof(row_t));
+    if (!rows) refuse(hello_seq, "out of memory for %lu rows", B);
 
     /* ---- the shared block ---- */
     snprintf(g_shm_name, sizeof g_shm_name, "/fe3lite-cpeer-%d", (int)getpid());
@@ -398,8 +750,8 @@ int main(int argc, char **argv) {
     float *scen = (float *)(base + bc->offset);
     uint8_t *mask = (uint8_t *)(base + bm->offset);
     const unsigned long NS = bs->d1, NF = bf->d1, NO = bo->d1, NC = bc->d1;
-    const int n_actions = 91, center = 45;
-    params[p_dt] = 1.0f; params[p_na] = (float)n_actions; params[p_c] = (float)center;
+    const int n_actions = N_ACTIONS, center = CENTER_ACTION;
+    params[p_dt] = (float)DECISION_S; params[p_na] = (float)n_actions; params[p_c] = (float)center;
 
     char welcome[1024];
     snprintf(welcome, sizeof welcome,
@@ -417,7 +769,6 @@ int main(int argc, char **argv) {
         if (m.type == REFUSE) die(EXIT_HANDSHAKE, "the client refused the handshake: %s", m.body);
         free(m.body);
         char err[512] = "";
-        const float dt = params[p_dt];
         if (m.type == STEP) {
             if (m.arg & FLAG_VALIDATE)
                 for (unsigned long i = 0; i < B && !err[0]; i++)
@@ -425,20 +776,10 @@ int main(int argc, char **argv) {
                         snprintf(err, sizeof err, "ValueError: action[%lu] = %lld is out of range: must be an index "
                                  "in 0..%d (heading offset index - %d deg)", i, (long long)action[i], n_actions - 1, center);
             for (unsigned long i = 0; i < B && !err[0]; i++) {
-                float *s = state + i * NS;
-                int32_t *f = flags + i * NF;
-                if (f[f_ph] != PHASE_CONNECTED) continue;
-                float off = (float)(action[i] - center);
-                s[s_x] = s[s_x] + off;
-                s[s_y] = s[s_y] + s[s_air] * dt;
-                s[s_t] = s[s_t] + dt;
-                s[s_off] = off;
-                s[s_r] = -0.01f * fabsf(off);
-                f[f_steps] += 1;
-                f[f_last] = (int32_t)action[i];
-                obs[i * NO + o_x] = fmaxf(-1.0f, fminf(1.0f, s[s_x] / 4000.0f));
-                obs[i * NO + o_y] = fmaxf(-1.0f, fminf(1.0f, s[s_y] / 4000.0f));
-                if (f[f_steps] >= TRIVIAL_STEPS) { f[f_ph] = PHASE_ENDED; f[f_term] = 1; }
+                rows[i].phase = flags[i * NF + g_flags_out[0]]; /* the agent may set a row's phase */
+                if (rows[i].phase != PHASE_CONNECTED) continue;
+                step_row(&rows[i], (int)action[i]);
+                write_row(&rows[i], state + i * NS, flags + i * NF, obs + i * NO);
             }
         } else if (m.type == RESET) {
             if (m.arg & FLAG_VALIDATE)
@@ -449,19 +790,18 @@ int main(int argc, char **argv) {
                                      col_name("scenarios", (int)k), i, (double)scen[i * NC + k]);
             for (unsigned long i = 0; i < B && !err[0]; i++) {
                 if (!mask[i]) continue;
-                float *s = state + i * NS;
-                int32_t *f = flags + i * NF;
-                memcpy(s, scen + i * NC, NC * sizeof(float));
-                s[s_x] = s[s_own_x0]; s[s_y] = s[s_own_y0];
-                s[s_t] = 0.0f; s[s_r] = 0.0f; s[s_off] = 0.0f;
-                f[f_ph] = PHASE_CONNECTED; f[f_term] = 0; f[f_trunc] = 0; f[f_steps] = 0;
-                obs[i * NO + o_x] = fmaxf(-1.0f, fminf(1.0f, s[s_x] / 4000.0f));
-                obs[i * NO + o_y] = fmaxf(-1.0f, fminf(1.0f, s[s_y] / 4000.0f));
+                memcpy(state + i * NS, scen + i * NC, NC * sizeof(float)); /* state begins with the scenario */
+                float sc[16];
+                for (int k = 0; k < 16; k++) sc[k] = scen[i * NC + g_scen_in[k]];
+                reset_row(&rows[i], sc);
+                write_row(&rows[i], state + i * NS, flags + i * NF, obs + i * NO);
             }
         } else if (m.type == FLYOUT) {
             for (unsigned long i = 0; i < B; i++) {
-                int32_t *f = flags + i * NF;
-                if (mask[i] && (f[f_ph] == PHASE_ENDED || f[f_ph] == PHASE_FLYOUT)) f[f_ph] = PHASE_ARRIVED;
+                rows[i].phase = flags[i * NF + g_flags_out[0]];
+                if (!mask[i] || (rows[i].phase != PHASE_ENDED && rows[i].phase != PHASE_FLYOUT)) continue;
+                flyout_row(&rows[i], m.arg);
+                write_row(&rows[i], state + i * NS, flags + i * NF, obs + i * NO);
             }
         } else if (m.type != PING && m.type != SHUTDOWN) {
             snprintf(err, sizeof err, "ProtocolError: unexpected message type %u during the session", m.type);
@@ -470,6 +810,7 @@ int main(int argc, char **argv) {
         else send_msg(DONE, m.seq, m.type, NULL);
         if (m.type == SHUTDOWN) { logmsg("shutdown requested by the client"); break; }
     }
+    free(rows);
     munmap(base, total);
     return EXIT_OK; /* atexit(cleanup) removes the FIFOs and server.info */
 }
