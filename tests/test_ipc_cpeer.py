@@ -17,7 +17,7 @@ import pytest
 import torch
 
 import fe3lite
-from fe3lite import rollout
+from fe3lite import evalsets, rollout
 from fe3lite.ipc import HandshakeRefused, PeerDied, PeerTimeout, RemoteSim
 from fe3lite.ipc import protocol as P
 from fe3lite.layout import FLAGS, SCENARIO, STATE, F, Phase, S
@@ -111,8 +111,10 @@ SCENARIO_PARAMS = {"side": "both", "wind_speed_m_s": [0, 8], "crossing_time_offs
 def test_c_peer_flies_the_taichi_kernels_trajectories(peer):
     n = 32
     scen = fe3lite.generate("paper", n, seed=11, params=SCENARIO_PARAMS)
-    py = fe3lite.Simulator(n)
-    with peer.connect(batch_size=n) as c:
+    reward = fe3lite.config.RewardConfig(w_nmac=-1.0, distance_unit_m=1000.0)
+    cfg = fe3lite.SimConfig(resolution_margin=0.05, reward=reward)
+    py = fe3lite.Simulator(n, cfg)
+    with peer.connect(config=cfg, batch_size=n) as c:
         assert int(c.params[PARAMS.index("n_actions")]) == 91          # written by the C peer
         py.reset(scen)
         c.reset(scen)
@@ -131,6 +133,41 @@ def test_c_peer_flies_the_taichi_kernels_trajectories(peer):
         c.flyout(ended)
         _compare(py, c, "after fly-out")
         assert 0 < int(py.column("resolved").sum()) and 0 < int(py.column("nmac").sum())
+    assert peer.finish()[0] == 0
+
+
+def test_c_peer_and_kernels_agree_on_every_held_offset_with_late_detection(peer):
+    """The exhaustive search's workload, on the late-detection stress set (look-ahead 90 s, read by
+    the C peer from the HELLO config): every offset held to the end of the episode, then the
+    fly-out. Large offsets held long make the fly-out turn far back, where an arrival rule that
+    declares a destination passed while still turning would cut the fly-out short."""
+    es = evalsets.get("stress_late", 10)
+    n = len(es) * 91
+    scen = es.scenarios.select(np.repeat(np.arange(len(es)), 91))
+    action = torch.arange(91).repeat(len(es))
+    py = fe3lite.Simulator(n, es.sim_config)
+    with peer.connect(config=es.sim_config, batch_size=n) as c:
+        py.reset(scen)
+        c.reset(scen)
+        _compare(py, c, "after reset")
+        while py.connected.any() or c.connected.any():
+            py.step(action)
+            c.step(action)
+        ended = py.flags[:, F.phase] == Phase.ENDED
+        left, path_before = c.column("dist_to_dest_m").clone(), c.column("own_path_m").clone()
+        py.flyout(ended)
+        c.flyout(ended)
+        for k in ("resolved", "nmac", "truncated", "phase", "own_arrived"):
+            assert torch.equal(py.column(k), c.column(k)), k
+        apart = py.column("steps") != c.column("steps")       # a resolution one step apart (see below)
+        assert int(apart.sum()) <= n // 50 and bool(((py.column("steps") - c.column("steps")).abs() <= 1).all())
+        same = ~apart
+        assert bool((c.column("own_path_m") - path_before >= left - 1.0)[ended].all())   # every fly-out is flown
+        # min_sep_after_m is sampled once per substep: an arrival one substep apart moves it by up to a
+        # substep of relative motion (40 m/s x 0.1 s)
+        for k, tol in (("own_path_m", 2.0), ("own_energy_j", 20.0), ("min_sep_after_m", 5.0)):
+            d = (py.column(k) - c.column(k)).abs()[same & ended]
+            assert bool((d <= tol).all()), f"{k}: Taichi and C differ by {float(d.max())} (tolerance {tol})"
     assert peer.finish()[0] == 0
 
 
@@ -193,6 +230,15 @@ def test_client_refuses_a_welcome_that_does_not_fit_its_config(peer):
         peer.connect(config=cfg)
     rc, log = peer.finish()
     assert rc == 4 and "the client refused the handshake: n_actions" in log
+    assert os.listdir(peer.dir) == []
+
+
+def test_c_peer_refuses_a_config_it_does_not_model(peer):
+    cfg = fe3lite.SimConfig(power=fe3lite.config.PowerConfig(include_turn_load=True))
+    with pytest.raises(HandshakeRefused, match='config: "include_turn_load":true is not modelled by the C peer'):
+        peer.connect(config=cfg)
+    rc, log = peer.finish()
+    assert rc == 4 and "handshake refused" in log
     assert os.listdir(peer.dir) == []
 
 

@@ -1,7 +1,7 @@
 /*
  * fe3_peer.c - a simulator written in C that speaks the fe3lite process-separated protocol,
  * version 1 (docs/protocol.md), on the CPU path (POSIX shared memory), and flies the model of
- * docs/spec.md with its default configuration.
+ * docs/spec.md.
  *
  * It shows that the protocol is language-neutral (written from docs/protocol.md, it takes the
  * simulator's side and is driven by the Python agent, fe3lite.ipc.RemoteSim), and it is an
@@ -11,17 +11,19 @@
  * it and through fe3lite.Simulator and compares the trajectories and the outcomes.
  *
  *   build:  cc -std=c11 -O2 -Wall -Wextra -o fe3_peer fe3_peer.c -lrt -lm
- *   run:    ./fe3_peer FIFO_DIR          (then: RemoteSim(B, fifo_dir=FIFO_DIR))
+ *   run:    ./fe3_peer FIFO_DIR          (then: RemoteSim(B, config, fifo_dir=FIFO_DIR))
  *
- * What it models (docs/spec.md sections): the paper family's kinematics at 1 s decisions and
- * 0.1 s substeps with the 150 deg/s heading-rate limit and wind crab (2), arrival, NMAC at
- * every substep, state-based detection, connection, resolution, truncation, fly-out (3), the
- * Table-2 observation with mirroring (4.1-4.3), the reward of Table 3 with energy in kJ and
- * distance in m (4.4), and the Phantom 4 power in level flight (6). It keeps its own double-
+ * What it models (docs/spec.md sections): kinematics at decision steps and substeps with the
+ * heading-rate limit and the wind crab (2); arrival, NMAC at every substep, state-based
+ * detection, connection, resolution, truncation and fly-out (3); the Table-2 observation with
+ * mirroring (4.1-4.3); the reward of Table 3 (4.4); the power in level flight (6). The numbers
+ * of the configuration (time steps, rate limit, thresholds, look-ahead, limits, power and
+ * reward parameters) come from the `config` line of HELLO; a configuration it does not model
+ * (`include_turn_load`, `drag_mode="projected"`) is refused by name. It keeps its own double-
  * precision state per row and writes the float32 buffers after every request; of the agent's
- * edits it reads back only the phase of each row (e.g. EMPTY), not the state. Limits: the default SimConfig only (the `config`
- * line of HELLO is not read; 91 actions), level flight, no turn load, and RESET validation
- * checks that the scenario values are finite, not their ranges.
+ * edits it reads back only the phase of each row (e.g. EMPTY), not the state. Limits: 91
+ * actions (max_offset_deg 45, offset_step_deg 1), level flight, and RESET validation checks
+ * that the scenario values are finite, not their ranges.
  *
  * Faults: the agent dying is noticed within 50 ms (pipe hang-up, or its pid gone); the
  * segment, the FIFOs and server.info are removed on every exit path (atexit, SIGTERM/SIGINT/
@@ -294,34 +296,84 @@ static buf_t *need_buf(uint32_t seq, const char *name, const char *dtype, int nd
 /* docs/spec.md, default SimConfig: written from the spec, in double precision, with headings
  * as angles (rad, clockwise from north) where the Taichi kernels use float32 unit vectors. */
 #define DEG (M_PI / 180.0)
-#define SUBSTEP_S 0.1
-#define N_SUBSTEPS 10
-#define DECISION_S 1.0
-#define MAX_TURN_RAD (150.0 * DEG * SUBSTEP_S) /* 150 deg/s over one substep */
-#define NMAC_R_M 152.4
-#define NMAC_H_M 30.48
-#define BROADCAST_M 6000.0
-#define LOOKAHEAD_S 180.0
-#define AGENT_LIMIT_S 300.0
-#define SIM_LIMIT_S 4100.0
+/* The SimConfig fields the model reads, with their defaults; the `config` line of HELLO sets
+ * them (parse_config). Names as in fe3lite.config, nested ones as in its JSON. */
+static struct {
+    double decision_dt_s, substep_dt_s, max_heading_rate_deg_s, nmac_radius_m, nmac_height_m, broadcast_range_m,
+        lookahead_s, resolution_margin, agent_time_limit_s, sim_time_limit_s;
+    double mass_kg, n_rotors, rotor_diameter_m, front_plate_area_m2, air_density_kg_m3, gravity_m_s2, kappa,
+        profile_mu_factor, solidity, blade_cd0, tip_speed_m_s, electrical_efficiency;
+    double w_energy, w_progress, terminal_base, w_late, late_threshold_s, w_extra_energy, w_nmac, energy_unit_j,
+        distance_unit_m;
+    int include_profile;
+} g_cfg = {1.0, 0.1, 150.0, 152.4, 30.48, 6000.0, 180.0, 0.0, 300.0, 4100.0,
+           1.41, 4, 0.24, 0.012, 1.225, 9.81, 1.15, 4.65, 0.10, 0.012, 72.0, 1.0,
+           -0.002, 0.001, 0.75, -0.5, 60.0, -0.001, 0.0, 1000.0, 1.0, 1};
+static int g_n_substeps = 10;
+#define SUBSTEP_S g_cfg.substep_dt_s
+#define N_SUBSTEPS g_n_substeps
+#define DECISION_S g_cfg.decision_dt_s
+#define MAX_TURN_RAD (g_cfg.max_heading_rate_deg_s * DEG * SUBSTEP_S) /* the rate limit over one substep */
+#define NMAC_R_M g_cfg.nmac_radius_m
+#define NMAC_H_M g_cfg.nmac_height_m
+#define RESOLVE_R_M (g_cfg.nmac_radius_m * (1.0 + g_cfg.resolution_margin))
+#define BROADCAST_M g_cfg.broadcast_range_m
+#define LOOKAHEAD_S g_cfg.lookahead_s
+#define AGENT_LIMIT_S g_cfg.agent_time_limit_s
+#define SIM_LIMIT_S g_cfg.sim_time_limit_s
 #define TIME_SLACK_S 1e-3
 #define EPS_V2 1e-6
 #define EPS_DIST_M 1e-6
 #define N_ACTIONS 91
 #define CENTER_ACTION 45
-/* reward, memorandum Table 3 with energy in kJ and distance in m (docs/spec.md 4.4) */
-#define W_ENERGY (-0.002)
-#define W_PROGRESS 0.001
-#define TERMINAL_BASE 0.75
-#define W_LATE (-0.5)
-#define LATE_S 60.0
-#define W_EXTRA (-0.001)
-#define ENERGY_UNIT_J 1000.0
+
+/* Read the numbers of the HELLO `config` JSON (flat "key":value search: the keys are unique).
+ * Returns NULL, or what the model cannot do, for the REFUSE message. */
+static const char *parse_config(const char *json, char *why, size_t n) {
+    static const struct { const char *key; double *field; } nums[] = {
+        {"decision_dt_s", &g_cfg.decision_dt_s}, {"substep_dt_s", &g_cfg.substep_dt_s},
+        {"max_heading_rate_deg_s", &g_cfg.max_heading_rate_deg_s}, {"nmac_radius_m", &g_cfg.nmac_radius_m},
+        {"nmac_height_m", &g_cfg.nmac_height_m}, {"broadcast_range_m", &g_cfg.broadcast_range_m},
+        {"lookahead_s", &g_cfg.lookahead_s}, {"resolution_margin", &g_cfg.resolution_margin},
+        {"agent_time_limit_s", &g_cfg.agent_time_limit_s}, {"sim_time_limit_s", &g_cfg.sim_time_limit_s},
+        {"mass_kg", &g_cfg.mass_kg}, {"n_rotors", &g_cfg.n_rotors}, {"rotor_diameter_m", &g_cfg.rotor_diameter_m},
+        {"front_plate_area_m2", &g_cfg.front_plate_area_m2}, {"air_density_kg_m3", &g_cfg.air_density_kg_m3},
+        {"gravity_m_s2", &g_cfg.gravity_m_s2}, {"kappa", &g_cfg.kappa}, {"profile_mu_factor", &g_cfg.profile_mu_factor},
+        {"solidity", &g_cfg.solidity}, {"blade_cd0", &g_cfg.blade_cd0}, {"tip_speed_m_s", &g_cfg.tip_speed_m_s},
+        {"electrical_efficiency", &g_cfg.electrical_efficiency},
+        {"w_energy", &g_cfg.w_energy}, {"w_progress", &g_cfg.w_progress}, {"terminal_base", &g_cfg.terminal_base},
+        {"w_late", &g_cfg.w_late}, {"late_threshold_s", &g_cfg.late_threshold_s},
+        {"w_extra_energy", &g_cfg.w_extra_energy}, {"w_nmac", &g_cfg.w_nmac}, {"energy_unit_j", &g_cfg.energy_unit_j},
+        {"distance_unit_m", &g_cfg.distance_unit_m}};
+    static const char *unsupported[] = {"\"include_turn_load\":true", "\"drag_mode\":\"projected\""};
+    char pat[64];
+    for (size_t k = 0; k < sizeof nums / sizeof nums[0]; k++) {
+        snprintf(pat, sizeof pat, "\"%s\":", nums[k].key);
+        const char *at = strstr(json, pat);
+        char *end = NULL;
+        double v = at ? strtod(at + strlen(pat), &end) : NAN;
+        if (!at || end == at + strlen(pat) || !isfinite(v)) {
+            snprintf(why, n, "config: field %s is missing or not a number", nums[k].key);
+            return why;
+        }
+        *nums[k].field = v;
+    }
+    for (size_t k = 0; k < sizeof unsupported / sizeof unsupported[0]; k++)
+        if (strstr(json, unsupported[k])) {
+            snprintf(why, n, "config: %s is not modelled by the C peer", unsupported[k]);
+            return why;
+        }
+    g_cfg.include_profile = strstr(json, "\"include_profile\":false") == NULL;
+    g_n_substeps = (int)lround(g_cfg.decision_dt_s / g_cfg.substep_dt_s);
+    return NULL;
+}
 
 /* Power required in level flight at horizontal airspeed vh (docs/spec.md 6.2, Phantom 4 of 6.3). */
 static double power_level_w(double vh) {
-    const double m = 1.41, g = 9.81, rho = 1.225, fx = 0.012, radius = 0.12, n_rot = 4.0;
-    const double kappa = 1.15, k_mu = 4.65, sigma = 0.10, cd0 = 0.012, tip = 72.0;
+    const double m = g_cfg.mass_kg, g = g_cfg.gravity_m_s2, rho = g_cfg.air_density_kg_m3;
+    const double fx = g_cfg.front_plate_area_m2, radius = g_cfg.rotor_diameter_m / 2, n_rot = g_cfg.n_rotors;
+    const double kappa = g_cfg.kappa, k_mu = g_cfg.profile_mu_factor, sigma = g_cfg.solidity, cd0 = g_cfg.blade_cd0;
+    const double tip = g_cfg.tip_speed_m_s;
     double weight = m * g, drag = 0.5 * rho * fx * vh * vh;
     double thrust = hypot(drag, weight), tilt = atan2(drag, weight);
     double vn = fmax(vh * sin(tilt), 0.0), vt = vh * cos(tilt);
@@ -333,8 +385,9 @@ static double power_level_w(double vh) {
         vi = fmax(vi - f / fp, 1e-4);
     }
     double mu = vt / tip;
-    double profile = n_rot * sigma * cd0 / 8.0 * rho * M_PI * radius * radius * pow(tip, 3) * (1.0 + k_mu * mu * mu);
-    return fmax(kappa * thrust * vi + drag * vh + profile, profile);
+    double profile = g_cfg.include_profile * n_rot * sigma * cd0 / 8.0 * rho * M_PI * radius * radius * pow(tip, 3)
+                     * (1.0 + k_mu * mu * mu);
+    return fmax(kappa * thrust * vi + drag * vh + profile, profile) / g_cfg.electrical_efficiency;
 }
 
 typedef struct {
@@ -427,7 +480,7 @@ static int line_of_sight_clear(const row_t *r) {
     double rx = r->ix - r->ox, ry = r->iy - r->oy, vx = ivx - gvx, vy = ivy - gvy, vv = vx * vx + vy * vy;
     double ts = vv > EPS_V2 ? fmin(fmax(-(rx * vx + ry * vy) / vv, 0.0), horizon) : 0.0;
     double mx = rx + vx * ts, my = ry + vy * ts;
-    return mx * mx + my * my >= NMAC_R_M * NMAC_R_M;
+    return mx * mx + my * my >= RESOLVE_R_M * RESOLVE_R_M;
 }
 
 /* Move (x, y) by (dx, dy); flying direct, arrive when the destination is within this move, or
@@ -545,7 +598,7 @@ static void step_row(row_t *r, int action) {
     else if (line_of_sight_clear(r)) { r->term = 1; r->resolved = 1; }
     r->trunc = !r->term && (r->agent_t >= AGENT_LIMIT_S - TIME_SLACK_S || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S);
     r->nmac = nmac;
-    r->reward = W_ENERGY * e / ENERGY_UNIT_J + W_PROGRESS * (d0 - d1);
+    r->reward = g_cfg.w_energy * e / g_cfg.energy_unit_j + g_cfg.w_progress * (d0 - d1) / g_cfg.distance_unit_m;
     r->extra_e = 0.0;
     if (r->term || r->trunc) {
         double vx, vy, t_direct;
@@ -556,7 +609,8 @@ static void step_row(row_t *r, int action) {
         r->end_tc = tc_end;
     }
     if (r->term)
-        r->reward += TERMINAL_BASE + (tc_end < LATE_S ? W_LATE : 0.0) + W_EXTRA * r->extra_e / ENERGY_UNIT_J;
+        r->reward += g_cfg.terminal_base + (tc_end < g_cfg.late_threshold_s ? g_cfg.w_late : 0.0)
+                     + g_cfg.w_extra_energy * r->extra_e / g_cfg.energy_unit_j + g_cfg.w_nmac * nmac;
     r->step_e = e;
     r->step_prog = d0 - d1;
 }
@@ -569,7 +623,7 @@ static void flyout_row(row_t *r, unsigned long max_steps) {
         advance(r, 1, 0.0, 0, &nmac, &min_r2);
         if (min_r2 < INFINITY) {
             r->min_sep_after = fmin(r->min_sep_after, sqrt(min_r2));
-            if (min_r2 < NMAC_R_M * NMAC_R_M && vertical_overlap(r)) r->los_after = 1;
+            if (min_r2 < RESOLVE_R_M * RESOLVE_R_M && vertical_overlap(r)) r->los_after = 1;
         }
         if (nmac) r->nmac_after = 1;
     }
@@ -680,12 +734,14 @@ int main(int argc, char **argv) {
     long batch = -1;
     unsigned long long total = 0;
     char device[64] = "";
+    const char *config_json = NULL;
     for (char *line = strtok(m.body, "\n"); line; line = strtok(NULL, "\n")) {
         int pid;
         if (sscanf(line, "client_pid %d", &pid) == 1) g_client_pid = pid;
         else if (sscanf(line, "batch_size %ld", &batch) == 1) {}
         else if (sscanf(line, "device %63s", device) == 1) {}
         else if (sscanf(line, "total_bytes %llu", &total) == 1) {}
+        else if (!strncmp(line, "config ", 7)) config_json = line + 7;
         else if (!strncmp(line, "buffer ", 7)) {
             if (g_nbufs == MAX_BUFS) refuse(m.seq, "too many buffers");
             buf_t *b = &g_bufs[g_nbufs++];
@@ -701,12 +757,15 @@ int main(int argc, char **argv) {
             g_ncols++;
         }
     }
-    free(m.body);
     uint32_t hello_seq = m.seq;
     open_to_agent();
     if (batch < 1) refuse(hello_seq, "HELLO: batch_size missing or < 1");
     if (strcmp(device, "cpu")) refuse(hello_seq, "device: the client wants %s, the C peer runs on cpu only", device);
     if (total == 0) refuse(hello_seq, "HELLO: total_bytes missing");
+    char why[256];
+    if (!config_json) refuse(hello_seq, "HELLO: config missing");
+    if (parse_config(config_json, why, sizeof why)) refuse(hello_seq, "%s", why);
+    free(m.body); /* config_json pointed into it */
     unsigned long B = (unsigned long)batch;
     buf_t *bp = need_buf(hello_seq, "params", "float32", 1, 0, total);
     buf_t *bs = need_buf(hello_seq, "state", "float32", 2, B, total);
