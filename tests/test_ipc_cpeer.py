@@ -186,8 +186,8 @@ def test_c_peer_serves_a_rollout_with_the_simulators_outcomes(peer):
         assert np.array_equal(out[k], want[k]), k
     # A resolution is declared when the predicted miss distance of the direct leg reaches R; the
     # kernels' float32 positions (a few centimetres off) can put that one decision step apart
-    # from the C peer's: 12 of 500 paper scenarios under MVP, 7 of 500 with these held offsets.
-    # Such rows may differ in what follows; every other row must agree.
+    # from the C peer's (experiments/cpeer_agreement.py: 7 to 45 of 500 scenarios, depending on the
+    # set and the policy). Such rows may differ in what follows; every other row must agree.
     steps_apart = out["steps"] != want["steps"]
     assert np.all(np.abs(out["steps"] - want["steps"]) <= 1) and steps_apart.sum() <= 2
     same = ~steps_apart
