@@ -298,3 +298,20 @@ def test_an_interrupted_request_does_not_desynchronise_the_session(peer, monkeyp
     assert (sim.column("steps") == 2).all() and (sim.column("agent_time_s") == 2.0).all()
     sim.close()
     assert peer.finish()[0] == 0
+
+
+def test_cpeer_agreement_script_smoke(peer_binary, monkeypatch, capsys):
+    import importlib.util
+    import json
+
+    path = SOURCE.parents[2] / "experiments" / "cpeer_agreement.py"
+    spec = importlib.util.spec_from_file_location("cpeer_agreement", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setattr(script.fe3lite.runtime, "versions", lambda: {"stub": "yes"})
+    monkeypatch.setattr("sys.argv", ["cpeer_agreement.py", "--count", "4"])
+    script.main()
+    record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert record["count"] == 4 and record["machine"]["cores"] >= 1 and len(record["results"]) == 6
+    for r in record["results"]:
+        assert r["scenarios"] == 4 and 0 <= r["differ_steps"] <= 4
