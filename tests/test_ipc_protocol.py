@@ -2,6 +2,7 @@
 text, and the shared-buffer table derived from fe3lite.layout (docs/protocol.md)."""
 
 import os
+import subprocess
 
 import pytest
 
@@ -86,9 +87,17 @@ def test_recover_dir_removes_a_stale_run_and_refuses_a_live_one(tmp_path):
     removed = C.recover_dir(d)
     assert any(name in r for r in removed) and any("FIFO" in r for r in removed)
     assert not os.path.exists("/dev/shm" + name) and os.listdir(d) == []
-    C.write_info(d, {"pid": os.getppid(), "protocol": 1})          # a live process
-    with pytest.raises(P.IPCError, match=f"in use by a running simulator \\(pid {os.getppid()}\\)"):
-        C.recover_dir(d)
+    os.mkfifo(tmp_path / P.TO_SIM)
+    fd = C.open_read(os.path.join(d, P.TO_SIM))
+    live = subprocess.Popen(["sleep", "60"], stdin=fd)             # a live simulator holds to_sim.fifo open
+    os.close(fd)
+    try:
+        C.write_info(d, {"pid": live.pid, "protocol": 1})
+        with pytest.raises(P.IPCError, match=f"in use by a running simulator \\(pid {live.pid}\\)"):
+            C.recover_dir(d)
+    finally:
+        live.kill()
+        live.wait()
 
 
 def test_protocol_doc_matches_the_code():

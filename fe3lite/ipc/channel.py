@@ -225,22 +225,63 @@ def unlink_segment(name: str | None) -> bool:
 
 
 def close_mapping(mm):
-    """Unmap unless tensors still view it (then the mapping goes with the last view)."""
-    if mm is None:
-        return
-    try:
-        mm.close()
-    except BufferError:
-        pass
+    """Let go of a mapping. It is unmapped when the last tensor viewing it goes: a
+    ``torch.frombuffer`` view holds a reference to the mmap object but no buffer export, so
+    ``mm.close()`` would unmap under a live view and a later read of it would segfault."""
+    del mm
 
 
 # ------------------------------------------------------------- FIFO directory -------
 def read_info(fifo_dir: str) -> dict | None:
+    """The directory's ``server.info`` (None if there is none); IPCError if it is not one."""
+    path = os.path.join(fifo_dir, P.INFO)
     try:
-        with open(os.path.join(fifo_dir, P.INFO)) as f:
-            return P.read_info(f.read())
+        with open(path, "rb") as f:
+            data = f.read(1 << 16)
     except FileNotFoundError:
         return None
+    try:
+        text = data.decode("ascii")
+    except UnicodeDecodeError:
+        raise P.IPCError(f"{path} is malformed: not ASCII text; remove it if no simulator uses "
+                         "this directory") from None
+    return P.read_info(text, where=path)
+
+
+def holds_file(pid: int, path: str) -> bool | None:
+    """Whether process ``pid`` has ``path`` open (from /proc/<pid>/fd); None if that cannot be
+    read (no /proc, another user's process)."""
+    target = os.path.realpath(path)
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except FileNotFoundError:
+        return False if os.path.isdir("/proc/self/fd") else None
+    except OSError:
+        return None
+    for fd in fds:
+        try:
+            if os.readlink(f"/proc/{pid}/fd/{fd}") == target:
+                return True
+        except OSError:
+            continue
+    return False
+
+
+def simulator_alive(fifo_dir: str, pid: int, settle_s: float = 0.0) -> bool:
+    """True if ``pid`` is a running simulator serving ``fifo_dir``: alive, not a zombie, and
+    holding the directory's ``to_sim.fifo`` open (a simulator does from before it writes
+    ``server.info``), so that a pid reused by an unrelated process is not taken for one.
+    settle_s: keep looking this long before saying no (a simulator between two sessions
+    reopens the FIFO)."""
+    deadline = time.monotonic() + settle_s
+    while True:
+        if not pid_alive(pid):
+            return False
+        if holds_file(pid, os.path.join(fifo_dir, P.TO_SIM)) is not False:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
 
 
 def write_info(fifo_dir: str, info: dict):
@@ -269,13 +310,13 @@ def recover_dir(fifo_dir: str) -> list:
     removed = []
     info = read_info(fifo_dir)
     if info is not None:
-        pid = int(info.get("pid", "0") or 0)
-        if pid_alive(pid) and pid != os.getpid():
+        pid = int(info["pid"])
+        if pid != os.getpid() and simulator_alive(fifo_dir, pid, settle_s=0.2):
             raise P.IPCError(f"FIFO directory {fifo_dir} is in use by a running simulator (pid {pid}); "
                              "stop it or choose another --fifo-dir")
         if unlink_segment(info.get("shm_name")):
             removed.append(f"shared-memory segment {info['shm_name']}")
-        removed.append(f"{P.INFO} of dead pid {pid}")
+        removed.append(f"{P.INFO} of pid {pid}, which is not a simulator serving it")
     for name in (P.TO_SIM, P.TO_AGENT):
         path = os.path.join(fifo_dir, name)
         try:

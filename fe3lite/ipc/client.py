@@ -39,6 +39,11 @@ _REMOTE_ERRORS = {c.__name__: c for c in (ValueError, TypeError, KeyError, Index
                                           ConfigError, P.ProtocolError)}
 
 
+def _ended_by_simulator(msg) -> P.ProtocolError:
+    name, _, text = msg.text().partition(": ")
+    return P.ProtocolError(f"the simulator ended the session: {text if name == 'ProtocolError' else msg.text()}")
+
+
 def _default_device() -> torch.device:
     rt = getattr(runtime, "_runtime", None)       # do not start Taichi here: the agent side needs none
     if rt is not None:
@@ -70,9 +75,15 @@ class _Session:
         self.pending = False        # a request was interrupted (Ctrl-C) before its reply came
 
     # --------------------------------------------------------------- requests ---
+    def check_open(self):
+        """Raise if the session is over: no call may touch a block or pipe that is gone."""
+        if self.broken:
+            raise P.PeerDied("the session with the simulator is over: " + self.broken.split("\n", 1)[0])
+        if self.closed:
+            raise P.PeerDied("the remote simulator is closed (RemoteSim.close() was called)")
+
     def request(self, msg_type: int, arg: int = 0, body: bytes = b"", timeout_s: float | None = None):
-        if self.closed or self.broken:
-            raise P.PeerDied(self.broken or "the remote simulator is closed")
+        self.check_open()
         what = T.NAMES[msg_type]
         try:
             if self.pending:            # the interrupted request's answer is still in the pipe
@@ -84,12 +95,16 @@ class _Session:
             self.pending = True         # from here on an answer is owed to us
             reply = self.chan.recv(self.reply_timeout_s if timeout_s is None else timeout_s, what=what)
             self.pending = False
+            if reply.type == T.ERROR and reply.seq == 0:
+                raise _ended_by_simulator(reply)
             if reply.version != P.VERSION:
                 raise P.ProtocolError(P.version_refusal(reply.version, "server", "client"))
             if reply.seq != self.seq or reply.type not in (T.DONE, T.ERROR):
                 raise P.ProtocolError(f"expected DONE or ERROR for {what} #{self.seq}, got {reply.name} "
                                       f"#{reply.seq}")
         except (P.PeerDied, P.PeerTimeout, P.ProtocolError) as e:
+            if isinstance(e, P.PeerDied):
+                e = self._farewell() or e
             raise self.fail(e) from None
         if reply.type == T.ERROR:
             name, _, text = reply.text().partition(": ")
@@ -100,6 +115,18 @@ class _Session:
         return reply
 
     # --------------------------------------------------------------- endings ---
+    def _farewell(self):
+        """The simulator's ERROR #0 (why it ended the session) if it is waiting in the pipe;
+        read without blocking after the pipe broke. None if there is none."""
+        for _ in range(4):
+            try:
+                msg = self.chan.recv(0.0, what="a last message")
+            except P.IPCError:
+                return None
+            if msg.type == T.ERROR and msg.seq == 0:
+                return _ended_by_simulator(msg)
+        return None
+
     def log_tail(self, n: int = 2000) -> str:
         if self.owned_dir and self.fifo_dir:
             try:
@@ -137,8 +164,11 @@ class _Session:
             self.block.close()
             self.block = None
         if peer_gone and self.fifo_dir:         # the survivor removes what the dead side left
-            info = C.read_info(self.fifo_dir)
-            if info is not None and C.pid_alive(int(info.get("pid", "0") or 0)):
+            try:
+                info = C.read_info(self.fifo_dir)
+            except P.IPCError:
+                info, peer_gone = None, False   # not a file we understand: leave the directory alone
+            if info is not None and C.simulator_alive(self.fifo_dir, int(info["pid"])):
                 peer_gone = False               # someone else's live server: leave its files alone
             elif info is not None:
                 C.unlink_segment(info.get("shm_name"))
@@ -217,6 +247,7 @@ class RemoteSim:
             fifo_dir = tempfile.mkdtemp(prefix="fe3lite-ipc-")
             popen = self._spawn(fifo_dir, server_args, python or sys.executable, start_timeout_s)
         self.fifo_dir = os.path.abspath(fifo_dir)
+        self._views = {}
         s = self._session = _Session(self.fifo_dir, owned, popen, timeout_s, reply_timeout_s, self.device)
         self._finalizer = weakref.finalize(self, s.close)
         try:
@@ -251,10 +282,10 @@ class RemoteSim:
         while True:
             info = C.read_info(self.fifo_dir)
             busy = stale = None
-            if info is not None and "pid" in info:
+            if info is not None:
                 pid = int(info["pid"])
                 other = int(info.get("client_pid", "0") or 0)
-                if not C.pid_alive(pid):
+                if not C.simulator_alive(self.fifo_dir, pid):
                     stale = pid             # left by a crash; a starting server will replace it
                 elif other and C.pid_alive(other):
                     busy = other
@@ -265,7 +296,8 @@ class RemoteSim:
             if time.monotonic() >= deadline:
                 if stale:
                     raise P.IPCError(f"stale FIFO directory {self.fifo_dir}: the simulator (pid {stale}) "
-                                     f"recorded in {P.INFO} is not running; starting a server on it "
+                                     f"recorded in {P.INFO} is not running (or is not a simulator "
+                                  f"holding {P.TO_SIM}); starting a server on it "
                                      f"(python -m fe3lite.serve --fifo-dir {self.fifo_dir}) recovers it")
                 if busy:
                     raise P.IPCError(f"the simulator on {self.fifo_dir} (pid {pid}) is serving client pid "
@@ -322,9 +354,7 @@ class RemoteSim:
             self._refuse(f"memory: {memory!r} cannot be opened by a client on {self.device} "
                          "(allowed: posix_shm on cpu, cuda_ipc on cuda)")
         v = M.views(s.block.raw, table)
-        self.params, self.state, self.flags, self.obs = v["params"], v["state"], v["flags"], v["obs"]
-        self.action_buffer, self.scenario_buffer = v["action"], v["scenarios"]
-        self.mask_buffer = v["mask"].view(torch.bool)
+        self._views = {**v, "mask": v["mask"].view(torch.bool)}
         self.server_pid = s.peer.pid
         s.ready = True
 
@@ -337,6 +367,21 @@ class RemoteSim:
         raise P.HandshakeRefused(f"handshake refused by the client: {reason}")
 
     # ------------------------------------------------------------------ interface ---
+    def _buffer(name, doc):         # noqa: N805 - a property factory used in the class body
+        def get(self):
+            self._session.check_open()      # after close() or a failure the block may be unmapped
+            return self._views[name]
+        return property(get, doc=doc)
+
+    params = _buffer("params", "float32 (N_PARAMS,): the simulator's parameter vector (shared)")
+    state = _buffer("state", "float32 (B, len(STATE)): per-scenario state (shared)")
+    flags = _buffer("flags", "int32 (B, len(FLAGS)): per-scenario flags (shared)")
+    obs = _buffer("obs", "float32 (B, OBS_DIM): observation (shared)")
+    action_buffer = _buffer("action", "int64 (B,): action indices read by STEP (shared)")
+    scenario_buffer = _buffer("scenarios", "float32 (B, 16): scenario rows read by RESET (shared)")
+    mask_buffer = _buffer("mask", "bool (B,): row mask read by RESET and FLYOUT (shared)")
+    del _buffer
+
     column = Simulator.column
     phase = Simulator.phase
     connected = Simulator.connected
@@ -400,7 +445,8 @@ class RemoteSim:
 
     def close(self):
         """Shut the simulator down (SHUTDOWN -> DONE) and release the block, pipes and files.
-        Tensor views taken earlier stay readable (CPU) until dropped."""
+        Every later call, and reading ``state``/``flags``/``obs``/``params``, raises
+        ``PeerDied``; tensor views taken earlier stay readable (CPU) until dropped."""
         self._finalizer()
 
     def __enter__(self):

@@ -291,13 +291,23 @@ def version_refusal(theirs: int, their_name: str, our_name: str) -> str:
             f"speaks version {VERSION}; run both sides from the same fe3lite release")
 
 
-def read_info(text: str) -> dict:
-    """Parse the FIFO directory's ``server.info`` (``key value`` lines)."""
+INFO_INTS = {"pid": 1, "client_pid": 0, "protocol": 0}     # integer keys of server.info: lowest value
+
+
+def read_info(text: str, where: str = INFO) -> dict:
+    """Parse the FIFO directory's ``server.info`` (``key value`` lines; ``pid`` required, the
+    integer keys checked). Raises IPCError naming the line for anything else."""
     out = {}
-    for line in text.splitlines():
+    for n, line in enumerate(text.splitlines(), 1):
         key, _, value = line.partition(" ")
-        if key:
-            out[key] = value
+        if not key:
+            continue
+        low = INFO_INTS.get(key)
+        if low is not None and not (value.isascii() and value.isdigit() and int(value) >= low):
+            raise IPCError(f"{where} is malformed: line {n} {line[:60]!r}: {key} must be an integer >= {low}")
+        out[key] = value
+    if "pid" not in out:
+        raise IPCError(f"{where} is malformed: it has no 'pid' line")
     return out
 
 

@@ -124,6 +124,7 @@ class Server:
                 return EXIT_PEER
             except P.ProtocolError as e:
                 self._log(f"protocol error: {e}; ending the session")
+                self._farewell(f"ProtocolError: protocol error on {P.TO_SIM}: {e}")
                 return EXIT_PEER
             return EXIT_OK
         finally:
@@ -142,6 +143,14 @@ class Server:
             self.block = None
         for k in ("shm_name", "client_pid"):
             self._info.pop(k, None)
+
+    def _farewell(self, text: str):
+        """Tell the agent why the session ends (ERROR #0, docs/protocol.md §8.1), so that it reports
+        the cause rather than a closed pipe; best effort, the agent may be gone."""
+        try:
+            self.chan.send(P.encode(P.MsgType.ERROR, 0, 0, text.encode()[:4096]), self.timeout_s)
+        except (P.IPCError, OSError):
+            pass
 
     def _on_signal(self, signum, frame):
         self._log(f"received {signal.Signals(signum).name}; cleaning up and exiting")
