@@ -25,14 +25,39 @@ class DDQN:
     name = "ddqn"
 
     def __init__(self, checkpoint, device="cpu"):
-        from rl.policy import load_policy   # the agent is imported only when asked for
+        from rl.policy import load_policy, read_checkpoint   # the agent is imported only when asked for
 
         self.checkpoint = os.fspath(checkpoint)
+        ck = read_checkpoint(self.checkpoint)
+        self.n_actions = ck["net"]["n_actions"]
+        sim = (ck.get("run_config") or {}).get("sim") if isinstance(ck.get("run_config"), dict) else None
+        # the action table it was trained with (None: the checkpoint does not say)
+        self.action_table = ({k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim}
+                             if isinstance(sim, dict) else None) or None
         self.policy = load_policy(self.checkpoint, device=device)
 
     def describe(self) -> dict:
-        return {"resolver": self.name, "checkpoint": self.checkpoint}
+        return {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
+
+    def sim_config_for(self, config):
+        """``config`` with this checkpoint's action table (its other settings kept), so that
+        its action indices mean the offsets it was trained with; CheckpointError if that is unknown."""
+        from rl.policy import CheckpointError
+
+        if config.n_actions == self.n_actions:
+            return config
+        if self.action_table:
+            mine = config.replace(**self.action_table)
+            if mine.n_actions == self.n_actions:
+                return mine
+        raise CheckpointError(f"{self.checkpoint}: the network has {self.n_actions} actions but the simulator flies "
+                         f"{config.n_actions} (max_offset_deg={config.max_offset_deg}, offset_step_deg="
+                         f"{config.offset_step_deg}), and the checkpoint's run config gives no action table that "
+                         f"fits ({self.action_table})")
 
     @torch.no_grad()
     def __call__(self, sim) -> torch.Tensor:
+        if sim.n_actions != self.n_actions:     # its indices would mean other heading offsets
+            raise ValueError(f"{self.checkpoint}: the network has {self.n_actions} actions, the simulator "
+                             f"{sim.n_actions}; build the simulator with DDQN.sim_config_for(config)")
         return self.policy(sim)

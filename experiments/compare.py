@@ -18,6 +18,7 @@ the relative heading), ``outcomes_<set>.npz`` (per-scenario outcomes of every ru
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -30,7 +31,7 @@ import torch
 
 import baselines
 from baselines import evaluate
-from fe3lite import atomic, evalsets, runtime
+from fe3lite import atomic, cli, evalsets, runtime
 
 DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive")
 
@@ -74,7 +75,9 @@ def parse_args(argv=None):
     for spec in args.resolvers:
         try:
             name, _ = baselines.parse_spec(spec)
-        except ValueError as e:
+            if name != "ddqn":
+                baselines.make(spec)            # settings checked now, not after the first set ran
+        except ValueError as e:                 # ConfigError included
             p.error(f"--resolvers: {e}")
         if name == "ddqn":
             p.error("--resolvers: give DDQN checkpoints with --ddqn PATH [PATH ...]")
@@ -87,6 +90,10 @@ def parse_args(argv=None):
         p.error(f"--count={args.count} is invalid: must be >= 1")
     if args.batch_size < 1:
         p.error(f"--batch-size={args.batch_size} is invalid: must be >= 1")
+    try:
+        cli.output_dir(args.out, "--out")
+    except cli.OutputError as e:
+        p.error(str(e))
     return args
 
 
@@ -237,7 +244,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     rt = runtime.init()
-    os.makedirs(args.out, exist_ok=True)
+    # every checkpoint is read (and refused if it cannot act) before any work starts
+    ddqn = [baselines.make("ddqn", checkpoint=path, device=rt.device) for path in args.ddqn]
     specs = sorted(args.resolvers, key=lambda s: baselines.parse_spec(s)[0] != "exhaustive")  # reference first
     t_all = time.perf_counter()
     results = {"format": "fe3lite.compare", "version": 1, "backend": rt.backend, "machine": runtime.machine(),
@@ -248,15 +256,18 @@ def main(argv=None) -> dict:
         es = evalsets.get(set_name, args.count)
         t_set = time.perf_counter()
         runs = {}
+        # each checkpoint flies with the action table it was trained with (CheckpointError if unknown)
+        es_ddqn = [dataclasses.replace(es, sim_config=res.sim_config_for(es.sim_config)) for res in ddqn]
         for spec in specs:
             res = baselines.make(spec)
             results["resolvers"][spec] = res.describe()
             runs[spec] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
             _log(f"{set_name:17s} {spec:28s} {runs[spec].wall_s:7.1f} s")
-        for i, path in enumerate(args.ddqn):
-            res = baselines.make("ddqn", checkpoint=path, device=rt.device)
-            results["resolvers"][f"ddqn[{i}]"] = res.describe()
-            runs[f"ddqn[{i}]"] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
+        for i, (res, es_i) in enumerate(zip(ddqn, es_ddqn)):
+            results["resolvers"][f"ddqn[{i}]"] = {**res.describe(), "n_actions": es_i.sim_config.n_actions,
+                                                  "max_offset_deg": es_i.sim_config.max_offset_deg,
+                                                  "offset_step_deg": es_i.sim_config.offset_step_deg}
+            runs[f"ddqn[{i}]"] = evaluate.run(res, es_i, batch_size=args.batch_size, device=rt.device)
             _log(f"{set_name:17s} {'ddqn[' + str(i) + ']':28s} {runs[f'ddqn[{i}]'].wall_s:7.1f} s")
         wall_set = time.perf_counter() - t_set
         ref = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "exhaustive"), None)
@@ -297,4 +308,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from rl.policy import CheckpointError
+
+    # bad input (a checkpoint that cannot act or does not fit the simulator): one line, exit 2
+    sys.exit(cli.run(main, "compare.py", errors=(CheckpointError,)))

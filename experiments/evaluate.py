@@ -20,7 +20,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    """Exit status: 0, or 2 with a one-line message for bad input (checkpoint, flags, paths)."""
+    from fe3lite import cli
+    from rl.policy import CheckpointError
+
+    return cli.run(_main, "evaluate.py", errors=(CheckpointError,), argv=argv)
+
+
+def _main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint", help="a checkpoint written by experiments/train.py")
     ap.add_argument("--scenarios", help="scenario-set JSON file (default: generate, see --count/--seed/--side)")
@@ -38,41 +46,49 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import fe3lite
-    from fe3lite import metrics, rollout
+    from fe3lite import cli, metrics, rollout
     from fe3lite.config import ConfigError, SimConfig, from_dict
-    from fe3lite.atomic import write_json
-    from fe3lite.scenarios import ScenarioError, ScenarioSet
+
+    for flag, v, low in (("--count", args.count, 1), ("--batch", args.batch, 1),
+                         ("--log-max-scenarios", args.log_max_scenarios, 0)):
+        if v is not None and v < low:
+            raise ConfigError(f"{flag}={v} is invalid: must be >= {low}")
+    from fe3lite.atomic import json_safe, write_json
+    from fe3lite.scenarios import ScenarioSet
     from rl.policy import CheckpointError, GreedyPolicy, load_qnet, read_checkpoint
 
-    try:
-        ck = read_checkpoint(args.checkpoint)
-        run_cfg = ck.get("run_config", {})
-        sim_cfg = from_dict(SimConfig, run_cfg["sim"]) if "sim" in run_cfg else SimConfig()
-        rt = fe3lite.runtime.init(args.device)
-        qnet = load_qnet(args.checkpoint, rt.device)
-        if args.scenarios:
-            scen = ScenarioSet.load(args.scenarios)
-        else:
-            count = args.count or run_cfg.get("val_scenarios", 100)
-            seed = args.seed if args.seed is not None else run_cfg.get("val_seed", 2)
-            side = args.side or run_cfg.get("val_side", "right")
-            scen = fe3lite.generate("paper", count, seed=seed, params={"side": side})
-        if args.batch < 1:
-            raise ConfigError(f"--batch={args.batch} is invalid: must be >= 1")
-    except (CheckpointError, ScenarioError, ConfigError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
+    ck = read_checkpoint(args.checkpoint)
+    run_cfg = ck.get("run_config", {})
+    if not isinstance(run_cfg, dict):
+        raise CheckpointError(f"{args.checkpoint}: field 'run_config' must be a dict, got {type(run_cfg).__name__}")
+    sim_cfg = from_dict(SimConfig, run_cfg["sim"]) if "sim" in run_cfg else SimConfig()
+    if ck["net"]["n_actions"] != sim_cfg.n_actions:
+        raise CheckpointError(f"{args.checkpoint}: the network has {ck['net']['n_actions']} actions, its simulator "
+                              f"config {sim_cfg.n_actions} (max_offset_deg={sim_cfg.max_offset_deg}, "
+                              f"offset_step_deg={sim_cfg.offset_step_deg})")
     run_dir = Path(args.checkpoint).resolve().parent.parent
-    out = Path(args.out) if args.out else run_dir / "eval.json"
+    out = cli.output_file(Path(args.out) if args.out else run_dir / "eval.json", "--out")
+    log_path = None if args.no_log else cli.output_file(Path(args.log) if args.log else out.with_suffix(".mcap"),
+                                                        "--log")
+    try:
+        rt = fe3lite.runtime.init(args.device)
+    except RuntimeError as e:
+        raise ConfigError(f"--device={args.device}: {e}") from None
+    qnet = load_qnet(args.checkpoint, rt.device)
+    if args.scenarios:
+        scen = ScenarioSet.load(args.scenarios)
+    else:
+        count = args.count or run_cfg.get("val_scenarios", 100)
+        seed = args.seed if args.seed is not None else run_cfg.get("val_seed", 2)
+        side = args.side or run_cfg.get("val_side", "right")
+        scen = fe3lite.generate("paper", count, seed=seed, params={"side": side})
     sim = fe3lite.Simulator(min(args.batch, len(scen)), sim_cfg, device=rt.device)
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "scenarios": repr(scen), "generator": scen.generator,
             "params": scen.params, "seed": scen.seed, "backend": rt.backend, "versions": fe3lite.runtime.versions()}
     hook, logger = None, None
-    if not args.no_log:
+    if log_path is not None:
         from fe3lite import tracklog
 
-        log_path = Path(args.log) if args.log else out.with_suffix(".mcap")
         logger = tracklog.TrackLogger(log_path, metadata={**meta, "sim_config": fe3lite.config.to_dict(sim_cfg)},
                                       scenarios=scen, max_scenarios=args.log_max_scenarios)
         hook = logger
@@ -88,7 +104,7 @@ def main(argv=None):
     if not args.no_outcomes:
         result["outcomes"] = {k: v.tolist() for k, v in outcomes.columns.items()}
     write_json(out, result)
-    print(json.dumps({"out": str(out), **result["metrics"], "wall_s": round(wall, 2)}))
+    print(json.dumps(json_safe({"out": str(out), **result["metrics"], "wall_s": round(wall, 2)})))
     return 0
 
 

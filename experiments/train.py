@@ -15,11 +15,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fe3lite.config import ConfigError  # noqa: E402
+from fe3lite import cli  # noqa: E402
 from rl.config import PRESETS, apply_overrides, preset  # noqa: E402
+from rl.policy import CheckpointError  # noqa: E402
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    """Exit status: 0, or 2 with a one-line message for bad input (config, paths, checkpoint)."""
+    return cli.run(_main, "train.py", errors=(CheckpointError,), argv=argv)
+
+
+def _main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="quick", help=f"one of {sorted(PRESETS)} (default: quick)")
     ap.add_argument("--name", default="", help="run name (runs/<name>/); default <preset>-seed<seed>")
@@ -30,22 +36,16 @@ def main(argv=None):
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     args = ap.parse_args(argv)
-    try:
-        cfg = apply_overrides(preset(args.preset, name=args.name), args.overrides)
-    except ConfigError as e:
-        ap.error(str(e))
+    cfg = apply_overrides(preset(args.preset, name=args.name), args.overrides)    # ConfigError: one line, exit 2
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
+    from fe3lite.atomic import json_safe
     from rl.train import train
 
-    out = Path(args.out) / cfg.run_name
-    try:
-        final = train(cfg, out, resume=args.resume, progress=not args.no_progress)
-    except (ConfigError, FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps({"run": str(out), **final}))
+    out = cli.output_dir(Path(args.out) / cfg.run_name, "--out")     # before any simulator is built
+    final = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps(json_safe({"run": str(out), **final})))
     return 0
 
 

@@ -6,6 +6,7 @@ destination; on any error the temporary file is removed and the destination is u
 """
 
 import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -51,10 +52,27 @@ def atomic_file(path, mode="w"):
             f.flush()
 
 
+def json_safe(obj):
+    """A copy that strict JSON can hold: NaN and +-inf (a metric over no scenario, say the
+    minimum time to conflict when nothing resolved) become None (null); NumPy scalars become
+    Python numbers."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) or (hasattr(obj, "dtype") and getattr(obj, "ndim", 1) == 0):
+        v = obj.item() if hasattr(obj, "item") else obj
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+    return obj
+
+
 def write_json(path, obj):
-    """JSON (no NaN/inf, compact) written atomically."""
+    """JSON (compact, strict: NaN/inf written as null, see ``json_safe``) written atomically."""
+    text = json.dumps(json_safe(obj), allow_nan=False, separators=(",", ":"))
     with atomic_file(path) as f:
-        json.dump(obj, f, allow_nan=False, separators=(",", ":"))
+        f.write(text)
 
 
 def write_text(path, text: str):

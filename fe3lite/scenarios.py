@@ -313,7 +313,12 @@ class ScenarioSet:
             field, value = _first_non_finite(json.loads(text))
             raise ScenarioError(f"{path}: {field} = {value}: every value must be a finite number "
                                 f"({e.literal} is not allowed)") from None
-        return cls.from_json(doc, where=path)
+        except RecursionError:
+            raise ScenarioError(f"{path}: not a scenario file: its JSON is nested too deeply to read") from None
+        try:
+            return cls.from_json(doc, where=path)
+        except RecursionError:
+            raise ScenarioError(f"{path}: not a scenario file: its JSON is nested too deeply") from None
 
     @classmethod
     def from_json(cls, doc, where="scenario set") -> "ScenarioSet":

@@ -14,7 +14,9 @@ Presets:
 import dataclasses
 import json
 import math
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from fe3lite.config import ConfigError, RewardConfig, SimConfig, from_dict, to_dict
 
@@ -101,6 +103,8 @@ class TrainConfig:
             _bad("batch_size", self.batch_size, f"<= replay_size ({self.replay_size})")
         if not isinstance(self.sim, SimConfig):
             _bad("sim", self.sim, "a SimConfig")
+        if not isinstance(self.name, str) or os.path.isabs(self.name) or ".." in Path(self.name).parts:
+            _bad("name", self.name, "a relative path inside the runs folder (no leading '/', no '..')")
         if self.num_envs > 65536 * 16:
             _bad("num_envs", self.num_envs, "<= 1,048,576")
 

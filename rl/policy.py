@@ -22,6 +22,9 @@ CHECKPOINT_VERSION = 1
 ACTIVATIONS = {"leaky_relu": nn.LeakyReLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
+NET_KEYS = ("obs_dim", "n_actions", "hidden", "activation")
+
+
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used; the message says why."""
 
@@ -76,7 +79,35 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     for k in ("net", "qnet"):
         if k not in ck:
             raise CheckpointError(f"{path}: field {k!r} is missing")
+    check_net_spec(ck["net"], path)
+    if not isinstance(ck["qnet"], dict) or not all(isinstance(v, torch.Tensor) for v in ck["qnet"].values()):
+        raise CheckpointError(f"{path}: field 'qnet' must be a state dict (parameter name -> tensor), "
+                              f"got {type(ck['qnet']).__name__}")
     return ck
+
+
+def check_net_spec(net, path="checkpoint"):
+    """Refuse a "net" entry that does not describe a Q-network this simulator can feed."""
+    from fe3lite import OBS_DIM
+    from fe3lite.params import MAX_ACTIONS
+
+    if not isinstance(net, dict):
+        raise CheckpointError(f"{path}: field 'net' must be a dict ({NET_KEYS}), got {type(net).__name__}")
+    missing = [k for k in NET_KEYS if k not in net]
+    if missing:
+        raise CheckpointError(f"{path}: net metadata lacks {missing} (needs {NET_KEYS})")
+    hidden, n = net["hidden"], net["n_actions"]
+    if net["obs_dim"] != OBS_DIM or isinstance(net["obs_dim"], bool):
+        raise CheckpointError(f"{path}: net obs_dim={net['obs_dim']!r} is invalid: the simulator's observation "
+                              f"has {OBS_DIM} entries")
+    if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_ACTIONS:
+        raise CheckpointError(f"{path}: net n_actions={n!r} is invalid: must be an int in 1..{MAX_ACTIONS}")
+    if (not isinstance(hidden, (list, tuple)) or not hidden
+            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)):
+        raise CheckpointError(f"{path}: net hidden={hidden!r} is invalid: must be a non-empty list of positive ints")
+    if net["activation"] not in ACTIVATIONS:
+        raise CheckpointError(f"{path}: net activation={net['activation']!r} is invalid: must be one of "
+                              f"{sorted(ACTIVATIONS)}")
 
 
 def load_qnet(path, device="cpu") -> nn.Module:
@@ -86,7 +117,12 @@ def load_qnet(path, device="cpu") -> nn.Module:
     try:
         qnet.load_state_dict(ck["qnet"])
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not match the network it declares ({e})") from None
+        raise CheckpointError(f"{path}: weights do not match the network it declares "
+                              f"({' '.join(str(e).split())})") from None
+    for name, t in qnet.state_dict().items():
+        if not torch.isfinite(t).all():
+            raise CheckpointError(f"{path}: weight {name} holds NaN or inf: this network cannot act "
+                                  "(a diverged run? use an earlier epoch_NNN.pt)")
     return qnet.to(device).eval()
 
 

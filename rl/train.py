@@ -29,18 +29,20 @@ import fe3lite
 from fe3lite import metrics, rollout
 from fe3lite.config import ConfigError
 from fe3lite.layout import S
-from fe3lite.atomic import write_json, write_text
+from fe3lite.atomic import json_safe, write_json, write_text
 
 from .config import TrainConfig
 from .env import Fe3liteEnv, outcome_arrays
 from .learner import FusedLearner, TorchRLLearner, make_actor
-from .policy import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, GreedyPolicy, atomic_torch_save, build_qnet, read_checkpoint
+from .policy import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, GreedyPolicy, atomic_torch_save,
+                     build_qnet, read_checkpoint)
 
 REPLAY_KEYS = ("observation", "action", "scenario", ("next", "observation"), ("next", "reward"),
                ("next", "terminated"), ("next", "truncated"), ("next", "done"))
 SET_METRICS = ("deconflicted_pct", "closest_connected_min_m", "closest_connected_mean_m", "tc_at_resolution_min_s",
                "tc_at_resolution_mean_s", "total_energy_kj", "extra_energy_mean_kj", "nmac_count", "truncated_count",
                "never_detected", "decisions_mean")
+RESUME_KEYS = ("run_config", "progress", "learner", "egreedy", "replay", "history", "rng")
 EVAL_EXTRA = ("deconflicted_strict_pct", "los_after_resolution_count", "min_sep_after_m")
 
 
@@ -244,7 +246,7 @@ class Trainer:
         w.writeheader()
         w.writerows(self.history)
         write_text(self.out / "metrics.csv", buf.getvalue())
-        write_text(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.history))
+        write_text(self.out / "metrics.jsonl", "".join(json.dumps(json_safe(r)) + "\n" for r in self.history))
 
     def _save(self):
         ck = {
@@ -268,6 +270,10 @@ class Trainer:
 
     def _load(self, path):
         ck = read_checkpoint(path, map_location=self.device)
+        missing = [k for k in RESUME_KEYS if k not in ck]
+        if missing:
+            raise CheckpointError(f"{path}: cannot resume from it: it lacks {missing} (only last.pt, written "
+                                  "every epoch, holds the learner, replay and RNG state)")
         saved = TrainConfig.from_dict(ck["run_config"])
         if saved.to_dict() != {**self.cfg.to_dict(), "epochs": saved.epochs}:
             diff = sorted(k for k, v in self.cfg.to_dict().items() if ck["run_config"].get(k) != v and k != "epochs")

@@ -11,7 +11,9 @@ exit status 2, never a traceback.
 """
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 
 from .log import LogError, read_log
@@ -22,7 +24,8 @@ def _parser():
     p.add_argument("file", help="an MCAP trajectory log, e.g. runs/<name>/eval.mcap")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
+    p.add_argument("--port", type=int, default=8080,
+                   help="port (default 8080; refused if taken; 0 picks a free one)")
     p.add_argument("--scenario", type=int, default=None, help="scenario index to show first / to plot")
     p.add_argument("--time", type=float, default=None, help="initial slider time, s (default: the end)")
     p.add_argument("--follow", action="store_true",
@@ -33,9 +36,26 @@ def _parser():
     return p
 
 
+def _check_png(path: str):
+    """Refuse an output that cannot be written before the log is read."""
+    d = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise LogError(f"--png {path}: is a directory; give a file name")
+    if not os.path.isdir(d):
+        raise LogError(f"--png {path}: folder {d} does not exist")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=d)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise LogError(f"--png {path}: cannot write in {d} ({e.strerror or e})") from None
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.png:
+            _check_png(args.png)
         if args.png or args.list:
             log = read_log(args.file)
             for w in log.warnings:

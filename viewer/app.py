@@ -35,6 +35,9 @@ class Viewer:
         self.playing = False
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.host, self.port = host, self.server.get_port()
+        if port != 0 and self.port != port:     # viser moves on to the next free port: refuse instead
+            self.server.stop()
+            raise LogError(f"port {port} on {host} is in use; choose another --port, or --port 0 for any free one")
         self.server.scene.set_up_direction("+z")
         self._build_scene()
         self._build_gui(initial_scenario)
