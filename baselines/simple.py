@@ -30,10 +30,11 @@ class DDQN:
         self.checkpoint = os.fspath(checkpoint)
         ck = read_checkpoint(self.checkpoint)
         self.n_actions = ck["net"]["n_actions"]
-        sim = (ck.get("run_config") or {}).get("sim") if isinstance(ck.get("run_config"), dict) else None
+        run_cfg = ck.get("run_config")
+        sim = run_cfg.get("sim") if isinstance(run_cfg, dict) else None
         # the action table it was trained with (None: the checkpoint does not say)
-        self.action_table = ({k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim}
-                             if isinstance(sim, dict) else None) or None
+        table = {k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim} if isinstance(sim, dict) else {}
+        self.action_table = table or None
         self.policy = load_policy(self.checkpoint, device=device)
 
     def describe(self) -> dict:
@@ -50,10 +51,10 @@ class DDQN:
             mine = config.replace(**self.action_table)
             if mine.n_actions == self.n_actions:
                 return mine
-        raise CheckpointError(f"{self.checkpoint}: the network has {self.n_actions} actions but the simulator flies "
-                         f"{config.n_actions} (max_offset_deg={config.max_offset_deg}, offset_step_deg="
-                         f"{config.offset_step_deg}), and the checkpoint's run config gives no action table that "
-                         f"fits ({self.action_table})")
+        raise CheckpointError(f"{self.checkpoint}: the network has {self.n_actions} actions but the simulator "
+                              f"flies {config.n_actions} (max_offset_deg={config.max_offset_deg}, offset_step_deg="
+                              f"{config.offset_step_deg}), and the checkpoint's run config gives no action table "
+                              f"that fits ({self.action_table})")
 
     @torch.no_grad()
     def __call__(self, sim) -> torch.Tensor:

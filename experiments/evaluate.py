@@ -47,16 +47,15 @@ def _main(argv=None):
 
     import fe3lite
     from fe3lite import cli, metrics, rollout
+    from fe3lite.atomic import json_safe, write_json
     from fe3lite.config import ConfigError, SimConfig, from_dict
+    from fe3lite.scenarios import ScenarioSet
+    from rl.policy import CheckpointError, GreedyPolicy, load_qnet, read_checkpoint
 
     for flag, v, low in (("--count", args.count, 1), ("--batch", args.batch, 1),
                          ("--log-max-scenarios", args.log_max_scenarios, 0)):
         if v is not None and v < low:
             raise ConfigError(f"{flag}={v} is invalid: must be >= {low}")
-    from fe3lite.atomic import json_safe, write_json
-    from fe3lite.scenarios import ScenarioSet
-    from rl.policy import CheckpointError, GreedyPolicy, load_qnet, read_checkpoint
-
     ck = read_checkpoint(args.checkpoint)
     run_cfg = ck.get("run_config", {})
     if not isinstance(run_cfg, dict):

@@ -297,7 +297,7 @@ class RemoteSim:
                 if stale:
                     raise P.IPCError(f"stale FIFO directory {self.fifo_dir}: the simulator (pid {stale}) "
                                      f"recorded in {P.INFO} is not running (or is not a simulator "
-                                  f"holding {P.TO_SIM}); starting a server on it "
+                                     f"holding {P.TO_SIM}); starting a server on it "
                                      f"(python -m fe3lite.serve --fifo-dir {self.fifo_dir}) recovers it")
                 if busy:
                     raise P.IPCError(f"the simulator on {self.fifo_dir} (pid {pid}) is serving client pid "
@@ -367,9 +367,9 @@ class RemoteSim:
         raise P.HandshakeRefused(f"handshake refused by the client: {reason}")
 
     # ------------------------------------------------------------------ interface ---
-    def _buffer(name, doc):         # noqa: N805 - a property factory used in the class body
+    def _buffer(name, doc):         # a property factory, used in the class body only
         def get(self):
-            self._session.check_open()      # after close() or a failure the block may be unmapped
+            self._session.check_open()      # a closed or failed session hands out no buffer
             return self._views[name]
         return property(get, doc=doc)
 

@@ -145,7 +145,7 @@ class Server:
             self._info.pop(k, None)
 
     def _farewell(self, text: str):
-        """Tell the agent why the session ends (ERROR #0, docs/protocol.md §8.1), so that it reports
+        """Tell the agent why the session ends (ERROR #0, docs/protocol.md §3), so that it reports
         the cause rather than a closed pipe; best effort, the agent may be gone."""
         try:
             self.chan.send(P.encode(P.MsgType.ERROR, 0, 0, text.encode()[:4096]), self.timeout_s)
