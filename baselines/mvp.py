@@ -3,9 +3,10 @@
 Derived from the published description (Eby 1994; Hoekstra, van Gent & Ruigrok 2002) as
 BlueSky implements it (``bluesky/traffic/asas/mvp.py``), reduced to one resolving vehicle:
 
-1. State-based detection with the resolver's own look-ahead: conflict when the intruder is
-   within broadcast range, the pair overlaps vertically, the predicted miss distance
-   d_cpa < R (R = the NMAC radius, the protected zone), t_out > 0 and t_in <= look-ahead.
+1. State-based detection (``fe3lite.detect``, the simulator's own) with the resolver's own
+   look-ahead: conflict when the intruder is within broadcast range, the pair overlaps
+   vertically, the predicted miss distance d_cpa < R (R = the NMAC radius, the protected
+   zone), t_out > 0 and t_in <= look-ahead.
 2. The miss vector at CPA, m = r + v t_cpa (r = p_intr - p_own, v = v_intr - v_own), is
    pushed out of the enlarged zone R_m = R * margin within t_cpa: the ownship's velocity
    changes by dv = -(R_m / c - |m|) / |t_cpa| * m / |m|, where c = cos(asin(R_m / |r|) -
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from fe3lite.config import ConfigError
+from fe3lite.detect import detect
 from fe3lite.layout import S
 
 from .common import EPS_V2, center_action, geometry, last_action, offset_to_action, signed_offset_deg
@@ -98,15 +100,15 @@ class MVP:
         radius = scfg.nmac_radius_m
         lookahead = cfg.lookahead_s if cfg.lookahead_s is not None else scfg.lookahead_s
         vv = (v * v).sum(1)
-        moving = vv > EPS_V2
-        t_cpa = torch.where(moving, -(r * v).sum(1) / vv.clamp_min(EPS_V2), torch.zeros_like(vv))
+        f32 = lambda x: x.to(torch.float32).contiguous()       # noqa: E731  (detect's dtype)
+        det = detect(f32(g["po"]), f32(g["vo"]), f32(g["pi"]), f32(g["vi"]), radius_m=radius, lookahead_s=lookahead,
+                     broadcast_range_m=scfg.broadcast_range_m, vertical_m=scfg.nmac_height_m,
+                     own_alt=f32(sim.state[:, S.own_alt]), intruder_alt=f32(sim.state[:, S.intr_alt]), check=False)
+        t_cpa = det["t_cpa"].to(r.dtype)
         m = r + v * t_cpa[:, None]
         d_cpa = m.norm(dim=1)
-        half = torch.sqrt((radius * radius - d_cpa * d_cpa).clamp_min(0.0)) / vv.clamp_min(EPS_V2).sqrt()
-        t_in, t_out = t_cpa - half, t_cpa + half
         dist = r.norm(dim=1)
-        conflict = (moving & ~g["intr_gone"] & (g["dz"].abs() < scfg.nmac_height_m) & (d_cpa < radius)
-                    & (t_out > 0) & (t_in <= lookahead) & (dist <= scfg.broadcast_range_m))
+        conflict = det["in_conflict"] & (vv > EPS_V2) & ~g["intr_gone"]
 
         # head-on / zero miss distance: the perpendicular of r, on the side the convention picks
         safe_dist = dist.clamp_min(1e-9)

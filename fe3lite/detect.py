@@ -14,7 +14,7 @@ OUTPUTS = ("t_cpa", "d_cpa", "t_in", "t_out", "in_conflict")
 
 def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_s,
            broadcast_range_m=math.inf, vertical_m=NMAC_HEIGHT_M, own_alt=None, intruder_alt=None,
-           own_vs=None, intruder_vs=None) -> dict:
+           own_vs=None, intruder_vs=None, check: bool = True) -> dict:
     """State-based detection for B pairs.
 
     Positions and velocities are float32 tensors of shape (B, 2) in metres and m/s (x east,
@@ -22,6 +22,9 @@ def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_
     (B,) tensors: ``t_cpa`` (s), ``d_cpa`` (m), ``t_in``/``t_out`` (s; +inf/-inf when no
     predicted loss of separation), ``in_conflict`` (bool): within broadcast range, predicted
     NMAC (d_cpa < radius_m with vertical overlap), t_out > 0 and t_in <= lookahead_s.
+
+    check: refuse non-finite values (one host round-trip per tensor; a caller inside a step
+    loop whose tensors come from the simulator may pass False).
     """
     rt = runtime.current()
     dev = own_pos.device if isinstance(own_pos, torch.Tensor) else rt.device
@@ -44,7 +47,7 @@ def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_
     if not isinstance(broadcast_range_m, (int, float)) or not broadcast_range_m > 0:
         raise ValueError(f"broadcast_range_m={broadcast_range_m!r} is invalid: must be > 0 (inf allowed)")
     for name, t in (("own_pos", own_pos), ("own_vel", own_vel), ("intruder_pos", intruder_pos),
-                    ("intruder_vel", intruder_vel), *vert.items()):
+                    ("intruder_vel", intruder_vel), *vert.items()) if check else ():
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name}: contains NaN or inf; every value must be finite")
     out = torch.empty(b, 5, dtype=torch.float32, device=dev)
