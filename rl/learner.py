@@ -86,6 +86,10 @@ def _device(module):
     return next(module.parameters()).device
 
 
+def _has_aten(*names):
+    return all(hasattr(torch.ops.aten, n) for n in names)
+
+
 class FusedLearner(_LossStats):
     """The same Double DQN update with a manual MLP forward/backward and fused Adam.
 
@@ -95,8 +99,16 @@ class FusedLearner(_LossStats):
 
     name = "fused"
 
-    def __init__(self, qnet: nn.Sequential, replay, *, lr, gamma, soft_update_zeta, batch_size):
+    def __init__(self, qnet: nn.Sequential, replay, *, lr, gamma, soft_update_zeta, batch_size,
+                 private_ops: bool = True):
         self.qnet = qnet
+        # torch._fused_adam_, aten.leaky_relu_backward and the replay storage's tensors are not
+        # public API: use them where this torch / TorchRL has them (private_ops=True), else the
+        # public equivalents (Optimizer.step, elementwise backward, storage.get)
+        self.private = {"fused_adam": private_ops and hasattr(torch, "_fused_adam_"),
+                        "act_backward": private_ops and _has_aten("leaky_relu_backward", "threshold_backward",
+                                                                  "tanh_backward"),
+                        "storage": private_ops}
         self.linears = [m for m in qnet if isinstance(m, nn.Linear)]
         acts = [m for m in qnet if not isinstance(m, nn.Linear)]
         if len(acts) != len(self.linears) - 1 or len({type(a) for a in acts}) > 1:
@@ -115,25 +127,31 @@ class FusedLearner(_LossStats):
         self._adam_state()
         self.replay = replay
         self.gamma = gamma
-        self.tau = 1.0 - soft_update_zeta
+        self.soft_update_zeta = soft_update_zeta
         self.batch_size = batch_size
         self._init_stats(dev)
         self._views = None
+        self._views_len = None
 
     def _adam_state(self):
         st = [self.optim.state[prm] for prm in self.params]
         self._steps = [s["step"] for s in st]
         self._exp_avg = [s["exp_avg"] for s in st]
         self._exp_avg_sq = [s["exp_avg_sq"] for s in st]
-        g = self.optim.param_groups[0]
-        self._adam_kw = dict(amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
-                             weight_decay=g["weight_decay"], eps=g["eps"], maximize=False, grad_scale=None,
-                             found_inf=None)
 
     def _adam_step(self, grads):
-        """torch.optim.Adam(fused=True).step(), minus the Python wrapper."""
+        """torch.optim.Adam(fused=True).step(), minus the Python wrapper. The settings are read
+        from the optimiser's param_groups at every step, so an lr schedule applies."""
+        if not self.private["fused_adam"]:
+            for prm, g in zip(self.params, grads):
+                prm.grad = g
+            self.optim.step()
+            return
+        g = self.optim.param_groups[0]
         torch._foreach_add_(self._steps, 1)
-        torch._fused_adam_(self.params, grads, self._exp_avg, self._exp_avg_sq, [], self._steps, **self._adam_kw)
+        torch._fused_adam_(self.params, grads, self._exp_avg, self._exp_avg_sq, [], self._steps, amsgrad=False,
+                           lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1], weight_decay=g["weight_decay"],
+                           eps=g["eps"], maximize=False, grad_scale=None, found_inf=None)
 
     # -- activation and the backward of the activation
     def _act(self, z):
@@ -146,6 +164,12 @@ class FusedLearner(_LossStats):
 
     def _act_backward(self, g, z, h):
         a = self.act
+        if not self.private["act_backward"]:       # the same values with public elementwise ops
+            if isinstance(a, nn.LeakyReLU):
+                return torch.where(z > 0, g, g * a.negative_slope)
+            if isinstance(a, nn.ReLU):
+                return torch.where(h > 0, g, torch.zeros_like(g))
+            return g * (1 - h * h)
         if isinstance(a, nn.LeakyReLU):
             return torch.ops.aten.leaky_relu_backward(g, z, a.negative_slope, False)
         if isinstance(a, nn.ReLU):
@@ -202,7 +226,13 @@ class FusedLearner(_LossStats):
         return loss, grads
 
     def _storage_views(self):
-        st = self.replay.storage._storage
+        """The replay storage's tensors. The private TensorDict covers the whole capacity and is
+        fetched once; the public ``storage.get`` covers the rows written so far, so it is fetched
+        again whenever the buffer has grown."""
+        st = getattr(self.replay.storage, "_storage", None) if self.private["storage"] else None
+        if st is None:
+            st = self.replay.storage.get(slice(None))
+            self._views_len = len(self.replay)
         self._views = (st["observation"], st["action"], st["next", "reward"], st["next", "observation"],
                        st["next", "terminated"])
         return self._views
@@ -210,7 +240,8 @@ class FusedLearner(_LossStats):
     def _sample_stacked(self):
         """A uniform mini-batch: ([s; s'] (2b, obs_dim), a, r, terminated), gathered from the
         replay storage into a preallocated buffer (no concatenation)."""
-        obs, act, rew, nobs, term = self._views or self._storage_views()
+        stale = self._views is None or (self._views_len is not None and self._views_len != len(self.replay))
+        obs, act, rew, nobs, term = self._storage_views() if stale else self._views
         b = self.batch_size
         if getattr(self, "_x", None) is None or self._x.shape[1] != obs.shape[1]:
             self._x = torch.empty(2 * b, obs.shape[1], dtype=obs.dtype, device=obs.device)
@@ -226,9 +257,6 @@ class FusedLearner(_LossStats):
         b = self.batch_size
         return x[:b].clone(), act, rew, x[b:].clone(), term
 
-    def update_on(self, obs, action, reward, next_obs, terminated):
-        self._apply(*self.loss_and_grads(obs, action, reward, next_obs, terminated))
-
     def _apply(self, loss, grads):
         self._adam_step(grads)
         self.loss_sum += loss
@@ -241,7 +269,7 @@ class FusedLearner(_LossStats):
 
     @torch.no_grad()
     def soft_update(self):
-        torch._foreach_lerp_(self.target, [p.detach() for p in self.params], self.tau)
+        torch._foreach_lerp_(self.target, [p.detach() for p in self.params], 1.0 - self.soft_update_zeta)
 
     def target_parameters(self):
         return self.target

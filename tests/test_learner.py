@@ -117,3 +117,53 @@ def test_epsilon_schedule_is_linear_in_transitions():
     assert torch.all(eg(td)["action"] == 7)
     eg.eps.fill_(1.0)
     assert (eg(TensorDict({"action": torch.full((500,), 7)}, [500]))["action"] != 7).float().mean() > 0.9
+
+
+@pytest.mark.parametrize("activation", ["leaky_relu", "relu", "tanh"])
+def test_public_fallbacks_give_the_private_ops_results(activation):
+    """Without torch's private ops (fused Adam kernel, aten activation backward, the replay
+    storage's tensors) the fused learner takes public paths to the same numbers."""
+    torch.manual_seed(5)
+    q_a = build_qnet(activation=activation)
+    q_b = build_qnet(activation=activation)
+    q_b.load_state_dict(q_a.state_dict())
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
+    rb.extend(_batch(100, seed=1))
+    kw = dict(lr=1e-3, gamma=0.99, soft_update_zeta=0.9, batch_size=64)
+    private = FusedLearner(q_a, rb, **kw)
+    public = FusedLearner(q_b, rb, **kw, private_ops=False)
+    assert all(private.private.values()) and not any(public.private.values())
+    for step in range(4):
+        if step == 2:
+            rb.extend(_batch(50, seed=2))              # the public storage view follows the growth
+        torch.manual_seed(10 + step)
+        private.update(1)
+        torch.manual_seed(10 + step)
+        public.update(1)
+        private.soft_update()
+        public.soft_update()
+    for a, b in zip(private.params + private.target, public.params + public.target):
+        torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-7)
+    assert private.take_stats()["td_loss"] == pytest.approx(public.take_stats()["td_loss"], rel=1e-6)
+
+
+@pytest.mark.parametrize("private_ops", [True, False])
+def test_fused_learner_follows_an_lr_schedule(private_ops):
+    """The learning rate is read from the optimiser at every step: a scheduler's change applies,
+    and lr = 0 leaves the parameters where they are."""
+    torch.manual_seed(6)
+    q = build_qnet()
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
+    rb.extend(_batch(100))
+    fused = FusedLearner(q, rb, lr=1e-3, gamma=0.99, soft_update_zeta=0.99, batch_size=64,
+                         private_ops=private_ops)
+    sched = torch.optim.lr_scheduler.LambdaLR(fused.optim, lambda epoch: 0.0 if epoch >= 1 else 1.0)
+    before = [p.detach().clone() for p in fused.params]
+    fused.update(1)
+    assert any(not torch.equal(a, b) for a, b in zip(before, fused.params))
+    sched.step()
+    assert fused.optim.param_groups[0]["lr"] == 0.0
+    frozen = [p.detach().clone() for p in fused.params]
+    fused.update(3)
+    for a, b in zip(frozen, fused.params):
+        torch.testing.assert_close(b, a, rtol=0, atol=0)
