@@ -191,21 +191,33 @@ def _turn(h, cmd, cos_max, sin_max, turn_angle):
 
 
 @ti.func
-def _move(p, step, step2, dest, direct, settled):
-    """Move by one substep's displacement (step, step2 = |step|^2); when flying direct, detect
-    arrival (destination within this substep's travel, or already passed once the heading has
-    settled on the command: while still turning back towards the destination it is not passed).
-    Returns (p, fraction of the substep flown, arrived)."""
+def compensated_add(p, lo, step):
+    """(p + lo) + step as a float32 pair (p', lo') with p' = fl(p + lo + step) and lo' the part
+    it lost (Kahan summation): the position stays within an ulp of the exact sum of thousands
+    of substeps instead of drifting by their rounding errors."""
+    y = step + lo
+    t = p + y
+    return t, y - (t - p)
+
+
+@ti.func
+def _move(p, lo, step, step2, dest, direct, settled):
+    """Move by one substep's displacement (step, step2 = |step|^2), p + lo the position as a
+    compensated pair; when flying direct, detect arrival (destination within this substep's
+    travel, or already passed once the heading has settled on the command: while still turning
+    back towards the destination it is not passed).
+    Returns (p, lo, fraction of the substep flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
     if direct and (d.dot(d) <= step2 or (settled and d.dot(step) <= 0.0)):
         frac = ti.min(ti.sqrt(d.dot(d) / step2), 1.0)
         p = dest
+        lo = vec2(0.0, 0.0)
         arrived = 1
     else:
-        p = p + step
-    return p, frac, arrived
+        p, lo = compensated_add(p, lo, step)
+    return p, lo, frac, arrived
 
 
 @ti.func
@@ -222,6 +234,8 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     w = vec2(state[i, S.wind_x], state[i, S.wind_y])
     po, ho = _own(state, i)
     pi, hi = _intr(state, i)
+    lo_o = vec2(state[i, S.own_x_lo], state[i, S.own_y_lo])
+    lo_i = vec2(state[i, S.intr_x_lo], state[i, S.intr_y_lo])
     dest_o = vec2(state[i, S.own_xd], state[i, S.own_yd])
     dest_i = vec2(state[i, S.intr_xd], state[i, S.intr_yd])
     va_o = state[i, S.own_airspeed]
@@ -261,7 +275,7 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
                     flown = ti.sqrt(step2)
                 else:
                     on_cmd = True
-            po, frac, arr = _move(po, step, step2, dest_o, own_direct, on_cmd)
+            po, lo_o, frac, arr = _move(po, lo_o, step, step2, dest_o, own_direct, on_cmd)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
@@ -271,7 +285,7 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
                 own_arr = 1
                 state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
         if intr_arr == 0:
-            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True, True)
+            pi, lo_i, _frac_i, intr_arr = _move(pi, lo_i, step_i, step_i2, dest_i, True, True)
         n += 1
         if intr_arr == 0:
             r = pi - po
@@ -289,6 +303,10 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     state[i, S.own_hy] = ho[1]
     state[i, S.intr_x] = pi[0]
     state[i, S.intr_y] = pi[1]
+    state[i, S.own_x_lo] = lo_o[0]
+    state[i, S.own_y_lo] = lo_o[1]
+    state[i, S.intr_x_lo] = lo_i[0]
+    state[i, S.intr_y_lo] = lo_i[1]
     flags[i, F.own_arrived] = own_arr
     flags[i, F.intr_arrived] = intr_arr
     flags[i, F.substeps] = n

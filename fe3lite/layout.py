@@ -127,6 +127,12 @@ _DYNAMIC = [
     Column("step_progress_m", "m", "reduction of the ownship's distance to destination during the step (dd_OD)"),
     Column("extra_energy_j", "J", "energy of flown path + direct leg to destination - original route energy (dE_t)"),
     Column("reward", "-", "reward of the last step (SPEC 4.4, weights from RewardConfig)"),
+    # low-order parts of the positions: the substep displacements are summed with compensation
+    # (Kahan), so float32 positions do not drift from the exact sum over thousands of substeps
+    Column("own_x_lo", "m", "ownship position, east, low-order part (position = own_x + own_x_lo)"),
+    Column("own_y_lo", "m", "ownship position, north, low-order part"),
+    Column("intr_x_lo", "m", "intruder position, east, low-order part"),
+    Column("intr_y_lo", "m", "intruder position, north, low-order part"),
 ]
 STATE = Layout(list(SCENARIO.columns) + _DYNAMIC)
 

@@ -174,20 +174,28 @@ def _turn(h, cmd, cos_max, sin_max, turn_angle):
     return h, turned, limited
 
 
-def _move(p, step, step2, dest, direct, settled):
-    """Move by one substep's displacement; when flying direct, detect arrival (destination
-    within this substep's travel, or already passed once the heading has settled on the command).
-    Returns (p, fraction flown, arrived)."""
+def compensated_add(p, lo, step):
+    """(p + lo) + step as a pair (p', lo'), Kahan summation (twin of the kernel's)."""
+    y = step + lo
+    t = p + y
+    return t, y - (t - p)
+
+
+def _move(p, lo, step, step2, dest, direct, settled):
+    """Move by one substep's displacement (p + lo the position as a compensated pair); when
+    flying direct, detect arrival (destination within this substep's travel, or already passed
+    once the heading has settled on the command). Returns (p, lo, fraction flown, arrived)."""
     frac = 1.0
     arrived = 0
     d = dest - p
     if direct and (d.dot(d) <= step2 or (settled and d.dot(step) <= 0.0)):
         frac = min(math.sqrt(d.dot(d) / step2), 1.0)
         p = dest
+        lo = vec2(0.0, 0.0)
         arrived = 1
     else:
-        p = p + step
-    return p, frac, arrived
+        p, lo = compensated_add(p, lo, step)
+    return p, lo, frac, arrived
 
 
 def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
@@ -204,6 +212,8 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
     w = _wind(st)
     po, ho = _own(st)
     pi, hi = _intr(st)
+    lo_o = vec2(st[S.own_x_lo], st[S.own_y_lo])
+    lo_i = vec2(st[S.intr_x_lo], st[S.intr_y_lo])
     dest_o = vec2(st[S.own_xd], st[S.own_yd])
     dest_i = vec2(st[S.intr_xd], st[S.intr_yd])
     va_o = st[S.own_airspeed]
@@ -238,7 +248,7 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
                     flown = math.sqrt(step2)
                 else:
                     on_cmd = True
-            po, frac, arr = _move(po, step, step2, dest_o, own_direct, on_cmd)
+            po, lo_o, frac, arr = _move(po, lo_o, step, step2, dest_o, own_direct, on_cmd)
             pw = p_straight
             if turn_load:
                 pw = power_w(prm, va_o, 0.0, turned / dt)
@@ -248,7 +258,7 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
                 own_arr = 1
                 st[S.arrival_time_s] = (n + frac) * dt
         if intr_arr == 0:
-            pi, _frac_i, intr_arr = _move(pi, step_i, step_i2, dest_i, True, True)
+            pi, lo_i, _frac_i, intr_arr = _move(pi, lo_i, step_i, step_i2, dest_i, True, True)
         n += 1
         if intr_arr == 0:
             r = pi - po
@@ -263,6 +273,8 @@ def advance(prm, st, fl, own_direct, cmd_own, stop_on_nmac):
     st[S.own_x], st[S.own_y] = po
     st[S.own_hx], st[S.own_hy] = ho
     st[S.intr_x], st[S.intr_y] = pi
+    st[S.own_x_lo], st[S.own_y_lo] = lo_o
+    st[S.intr_x_lo], st[S.intr_y_lo] = lo_i
     fl[F.own_arrived] = own_arr
     fl[F.intr_arrived] = intr_arr
     fl[F.substeps] = n

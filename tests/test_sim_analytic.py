@@ -61,7 +61,7 @@ def test_straight_flight_in_wind(dpsi, speed, wind, seed):
         t = x[S.time_s]
         for v, (start, u, gs) in legs.items():
             p = x[[getattr(S, f"{v}_x"), getattr(S, f"{v}_y")]]
-            np.testing.assert_allclose(p, start + gs * t * u, atol=0.05 + 2e-6 * gs * t)
+            np.testing.assert_allclose(p, start + gs * t * u, atol=2e-3)   # compensated sums: no drift
             air = x[getattr(S, f"{v}_airspeed")] * x[[getattr(S, f"{v}_hx"), getattr(S, f"{v}_hy")]] + w
             np.testing.assert_allclose(air, gs * u, atol=1e-4)         # the ground track is the course
         if not bool(sim.connected.any()):

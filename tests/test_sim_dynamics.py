@@ -137,7 +137,8 @@ def test_left_encounters_mirror_right_ones_bit_for_bit():
     sr.reset(right)
     sl.reset(left)
     assert (sr.state[:, S.mirror] == 1).all() and (sl.state[:, S.mirror] == -1).all()
-    mirrored = [S.own_x, S.own_hx, S.intr_x, S.intr_hx, S.route_ux, S.offset_deg, S.mirror] + xs
+    mirrored = [S.own_x, S.own_x_lo, S.own_hx, S.intr_x, S.intr_x_lo, S.intr_hx, S.route_ux, S.offset_deg,
+                S.mirror] + xs
 
     def assert_mirror():
         a, m = sr.state.clone(), sl.state.clone()

@@ -55,7 +55,8 @@ def episode(sim, action_list, record=None):
 
 # ------------------------------------------------------------------ mirror symmetry ---
 MIRRORED_INPUT = [S.own_x0, S.own_xd, S.intr_x0, S.intr_xd, S.wind_x, S.cp_x]
-MIRRORED_STATE = MIRRORED_INPUT + [S.own_x, S.own_hx, S.intr_x, S.intr_hx, S.route_ux, S.offset_deg, S.mirror]
+MIRRORED_STATE = MIRRORED_INPUT + [S.own_x, S.own_x_lo, S.own_hx, S.intr_x, S.intr_x_lo, S.intr_hx, S.route_ux,
+                                  S.offset_deg, S.mirror]
 
 
 @SETTINGS
