@@ -21,7 +21,6 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 | ``delta_e_excess_mean_kj`` | mean of (dE_t - exhaustive's dE_t) over the same scenarios |
 | ``path_extension_mean_m`` | flown path minus the start-destination distance, deconflicted scenarios |
 | ``decisions_mean`` | decision steps per episode |
-| ``flyout_invalid_count`` | episodes whose fly-out flew less than the straight distance left (see below) |
 | ``wall_s`` | wall time of the run (simulation, resolver and fly-out) |
 
 Fly-out validity: the simulator's arrival test (``_kernels._fly_vehicle``) also declares a
@@ -48,15 +47,6 @@ from fe3lite.sim import Simulator
 from .common import FLYOUT_TOLERANCE_M
 
 LATE_THRESHOLD_S = 60.0    # memorandum Eq. 5: a resolution with t_c below this is late
-
-METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_count", "truncated_count",
-           "los_after_count", "nmac_after_count", "closest_min_m", "closest_mean_m", "tc_at_resolution_min_s",
-           "tc_at_resolution_mean_s", "tc_before_resolution_min_s", "tc_before_resolution_mean_s",
-           "late_resolution_count",
-           "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
-           "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
-           "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")
-
 
 @dataclass
 class Run:
@@ -174,7 +164,6 @@ def summarize(r: Run, reference: Run | None = None) -> dict:
         "delta_e_ratio_to_exhaustive": math.nan, "delta_e_excess_mean_kj": math.nan, "paired_with_exhaustive": 0,
         "path_extension_mean_m": _stat((o["own_path_m"] - r.route_length_m)[ok], np.mean),
         "decisions_mean": _stat(o["steps"][c], np.mean),
-        "flyout_invalid_count": int((c & ~valid).sum()),
         "wall_s": r.wall_s,
     }
     if reference is not None:

@@ -50,7 +50,6 @@ COLUMNS = (
     ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.2f}"),
     ("path_extension_mean_m", "path ext. (m)", "{:.1f}"),
     ("decisions_mean", "decisions", "{:.1f}"),
-    ("flyout_invalid_count", "fly-out invalid", "{:.0f}"),
     ("wall_s", "wall (s)", "{:.1f}"),
 )
 

@@ -114,7 +114,6 @@ def stress_late(count: int | None = None, config: SimConfig | None = None) -> Ev
 
 SETS = {f.__name__: f for f in (paper_validation, test_10k, stress_offset, stress_speed, stress_wind, stress_late)}
 NAMES = tuple(SETS)
-STRESS_NAMES = tuple(STRESS_SEEDS)
 
 
 def get(name: str, count: int | None = None, config: SimConfig | None = None) -> EvalSet:

@@ -68,13 +68,13 @@ def current() -> Runtime:
 
 
 def versions() -> dict:
-    """Versions of the stack, for benchmark and run records."""
+    """Versions of the stack, for benchmark, run and trajectory-log records."""
     import platform
     from importlib import metadata
 
     out = {"python": platform.python_version(), "torch": torch.__version__}
     # read installed versions without importing the packages (torchrl takes seconds to import)
-    for dist in ("numpy", "taichi", "torchrl", "tensordict"):
+    for dist in ("fe3lite", "numpy", "taichi", "mcap", "torchrl", "tensordict"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:

@@ -44,6 +44,7 @@ import time
 import numpy as np
 
 from . import foxglove_schemas as fs
+from . import runtime, units
 from .layout import F, Phase, S
 
 FORMAT = "fe3lite.tracklog"
@@ -64,20 +65,6 @@ _WGS84_E2 = 6.69437999014e-3
 
 class TrackLogError(ValueError):
     """A bad argument to the trajectory logger; the message names it."""
-
-
-def _versions() -> dict:
-    """Versions of the stack from package metadata (importing torchrl just to ask costs seconds)."""
-    import platform
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for dist in ("fe3lite", "numpy", "torch", "taichi", "mcap", "torchrl", "tensordict"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 # ------------------------------------------------------------------ geodesy ----------
@@ -182,10 +169,6 @@ def disc(x, y, z, radius, rgba, thickness=2.0) -> dict:
             "top_scale": 1.0, "color": _c(rgba)}
 
 
-def heading_deg(hx, hy):
-    return float(np.remainder(np.degrees(np.arctan2(hx, hy)), 360.0))
-
-
 # ------------------------------------------------------------------ the logger -------
 class TrackLogger:
     """Streaming MCAP writer of scenario tracks; an ``on_event`` hook for ``rollout.run``.
@@ -274,7 +257,7 @@ class TrackLogger:
         from . import runtime
         from .config import to_dict
 
-        meta_versions = _versions()
+        meta_versions = runtime.versions()
         meta = {"format": FORMAT, "format_version": str(VERSION),
                 "origin": json.dumps({"latitude_deg": self.origin[0], "longitude_deg": self.origin[1],
                                       "altitude_m": self.origin[2]}),
@@ -409,8 +392,8 @@ class TrackLogger:
     def _sample(self, r, sid, vals, s, f, *, phase, action, interpolated):
         t = float(vals["time_s"])
         ns = self._ns(t)
-        oh = heading_deg(s[S.own_hx], s[S.own_hy])
-        ih = heading_deg(s[S.intr_hx], s[S.intr_hy])
+        oh = float(units.heading_deg(s[S.own_hx], s[S.own_hy]))
+        ih = float(units.heading_deg(s[S.intr_hx], s[S.intr_hy]))
         msg = {"timestamp": _stamp(ns), "scenario": sid, "phase": Phase.NAMES[phase], "interpolated": interpolated,
                "action": action, "own_heading_deg": round(oh, 4), "intr_heading_deg": round(ih, 4)}
         msg.update({k: _num(vals[k]) for k in fs.SAMPLE_STATE_COLUMNS})

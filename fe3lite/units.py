@@ -1,22 +1,11 @@
 """Unit conversions: the one place where degrees, feet and kJ meet the SI used inside."""
 
-import math
-
-DEG = math.pi / 180.0          # rad per degree
 FT = 0.3048                    # m per foot
 J_PER_KJ = 1000.0
 
 NMAC_RADIUS_M = 500 * FT       # 152.4 m, FAA NMAC horizontal
 NMAC_HEIGHT_M = 100 * FT       # 30.48 m, FAA NMAC vertical
 CRUISE_ALT_M = 400 * FT        # 121.92 m
-
-
-def deg2rad(x):
-    return x * DEG
-
-
-def rad2deg(x):
-    return x / DEG
 
 
 def heading_deg(hx, hy):

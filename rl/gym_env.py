@@ -50,7 +50,6 @@ from fe3lite.layout import FLAGS, STATE
 from fe3lite.scenarios import GENERATORS
 
 ENV_ID = "fe3lite/PairwiseConflict-v0"
-OBS_NAMES = OBS.names
 _OBS_LOW = np.array([c.low for c in OBS.columns], dtype=np.float64)
 _OBS_HIGH = np.array([c.high for c in OBS.columns], dtype=np.float64)
 

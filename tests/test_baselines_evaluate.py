@@ -32,7 +32,7 @@ def test_summary_numbers():
     np.testing.assert_array_equal(r.flyout_valid, [True, False, True, True])
     m = evaluate.summarize(r)
     assert m["conflicts"] == 4 and m["deconflicted_pct"] == 50.0 and m["resolved_pct"] == 75.0
-    assert m["nmac_count"] == 1 and m["los_after_count"] == 1 and m["flyout_invalid_count"] == 1
+    assert m["nmac_count"] == 1 and m["los_after_count"] == 1
     assert m["delta_e_mean_kj"] == pytest.approx(0.1)              # only scenario 0 is valid and deconflicted
     assert m["path_extension_mean_m"] == pytest.approx(20.0)
     assert m["closest_min_m"] == 150.0 and m["closest_mean_m"] == 262.5

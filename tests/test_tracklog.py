@@ -208,7 +208,7 @@ def test_heading_orientation_points_the_arrow_along_the_course():
 
     for hdg, want in ((0.0, (0.0, 1.0)), (90.0, (1.0, 0.0)), (225.0, (-math.sqrt(0.5), -math.sqrt(0.5)))):
         assert rotate_x(tracklog._yaw_quat(hdg)) == pytest.approx(want, abs=1e-9)
-    assert tracklog.heading_deg(1.0, 0.0) == pytest.approx(90.0)
+    assert fe3lite.units.heading_deg(1.0, 0.0) == pytest.approx(90.0)
 
 
 def test_bad_arguments_are_refused_by_name(tmp_path):
