@@ -569,7 +569,7 @@ def flyout_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                     flags[i, F.nmac_after] = 1
                 n += 1
             if flags[i, F.own_arrived] != 0 or state[i, S.time_s] >= prm[P.sim_time_limit] - TIME_EPS_S:
-                flags[i, F.phase] = Phase.ARRIVED
+                flags[i, F.phase] = Phase.FLYOUT_DONE
             finish_detection(prm, state, flags, obs, i)
 
 

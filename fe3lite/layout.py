@@ -137,7 +137,7 @@ _DYNAMIC = [
 STATE = Layout(list(SCENARIO.columns) + _DYNAMIC)
 
 FLAGS = Layout([
-    Column("phase", "enum", "Phase value: EMPTY, APPROACH, CONNECTED, ENDED, FLYOUT, ARRIVED, NO_CONFLICT"),
+    Column("phase", "enum", "Phase value: EMPTY, APPROACH, CONNECTED, ENDED, FLYOUT, FLYOUT_DONE, NO_CONFLICT"),
     Column("terminated", "bool", "the episode ended in a terminal state (resolved or NMAC)"),
     Column("truncated", "bool", "the episode hit the agent or simulation time limit"),
     Column("resolved", "bool", "the ownship had a clear line of sight to its destination"),
@@ -171,17 +171,17 @@ class Phase:
     CONNECTED = 2
     ENDED = 3
     FLYOUT = 4
-    ARRIVED = 5
+    FLYOUT_DONE = 5
     NO_CONFLICT = 6
 
-    NAMES = ("EMPTY", "APPROACH", "CONNECTED", "ENDED", "FLYOUT", "ARRIVED", "NO_CONFLICT")
+    NAMES = ("EMPTY", "APPROACH", "CONNECTED", "ENDED", "FLYOUT", "FLYOUT_DONE", "NO_CONFLICT")
     DOCS = (
         "no scenario loaded",
         "flying the routes, conflict not yet detected (only inside reset)",
         "the agent commands the ownship heading offset",
         "episode over (terminated or truncated), frozen until fly-out or reset",
         "flying direct to the destination after the episode",
-        "fly-out finished: ownship at its destination (or at the simulated-time limit)",
+        "fly-out finished: the ownship reached its destination or the simulated-time limit (own_arrived says which)",
         "the scenario reached its end without any detected conflict (never connected)",
     )
 

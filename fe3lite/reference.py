@@ -523,7 +523,7 @@ def flyout_row(prm, st, fl, ob, max_steps):
             fl[F.nmac_after] = 1
         n += 1
     if fl[F.own_arrived] != 0 or st[S.time_s] >= prm[P.sim_time_limit] - TIME_EPS_S:
-        fl[F.phase] = Phase.ARRIVED
+        fl[F.phase] = Phase.FLYOUT_DONE
     finish_detection(prm, st, fl, ob)
     return ob
 

@@ -13,7 +13,7 @@ from fe3lite.rollout import Outcomes
 def _run(resolved, nmac, los_after, own_energy, own_path, end_path, end_dist, tc_before, steps):
     n = len(resolved)
     z = np.zeros(n)
-    cols = {"phase": np.full(n, Phase.ARRIVED), "resolved": np.array(resolved), "nmac": np.array(nmac),
+    cols = {"phase": np.full(n, Phase.FLYOUT_DONE), "resolved": np.array(resolved), "nmac": np.array(nmac),
             "los_after": np.array(los_after), "nmac_after": np.zeros(n, dtype=int), "truncated": np.zeros(n, dtype=int),
             "own_energy_j": np.array(own_energy, dtype=float), "route_energy_j": np.full(n, 40_000.0),
             "extra_energy_j": np.array(own_energy, dtype=float) - 40_000.0, "own_path_m": np.array(own_path, float),

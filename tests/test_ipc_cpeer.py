@@ -116,7 +116,7 @@ class TrivialTwin:
     def flyout(self, mask=None, max_steps=None):
         f = self.flags.numpy()
         m = mask.numpy() & np.isin(f[:, F.phase], (Phase.ENDED, Phase.FLYOUT))
-        f[m, F.phase] = Phase.ARRIVED
+        f[m, F.phase] = Phase.FLYOUT_DONE
 
 
 def _policy(sim):
@@ -145,7 +145,7 @@ def test_c_peer_serves_a_rollout_that_matches_its_twin_bit_for_bit(peer):
     for (k1, s1, f1, o1), (k2, s2, f2, o2) in zip(remote_log, twin_log):
         assert k1 == k2 and torch.equal(f1, f2) and torch.equal(o1, o2)
         assert torch.equal(s1, s2)
-    assert (out["steps"] == 10).all() and (out["phase"] == Phase.ARRIVED).all()
+    assert (out["steps"] == 10).all() and (out["phase"] == Phase.FLYOUT_DONE).all()
     for k in out.columns:
         assert (out[k] == twin_out[k]).all(), k
     assert rc == 0, log

@@ -245,7 +245,7 @@ def test_route_following_flyout_reaches_destination_with_route_energy():
     np.testing.assert_allclose(st[:, S.extra_energy_j], 0.0, atol=0.5)
     sim.flyout()
     st = sim.state.double().numpy()
-    assert (sim.phase == Phase.ARRIVED).all() and (sim.flags[:, F.own_arrived] == 1).all()
+    assert (sim.phase == Phase.FLYOUT_DONE).all() and (sim.flags[:, F.own_arrived] == 1).all()
     np.testing.assert_array_equal(st[:, [S.own_x, S.own_y]], st[:, [S.own_xd, S.own_yd]])
     assert (st[:, S.dist_to_dest_m] == 0).all()
     # float32 sums of ~4000 substeps: 1e-4 relative; the float64 twin below shows the identity exactly
@@ -258,7 +258,7 @@ def test_route_following_flyout_reaches_destination_with_route_energy():
     while twin.connected.any():
         twin.step(np.array([HOLD]))
     twin.flyout()
-    assert twin.flags[0, F.phase] == Phase.ARRIVED and twin.flags[0, F.nmac] == 1
+    assert twin.flags[0, F.phase] == Phase.FLYOUT_DONE and twin.flags[0, F.nmac] == 1
     assert twin.state[0, S.own_energy_j] == pytest.approx(twin.state[0, S.route_energy_j], rel=1e-9)
     assert twin.state[0, S.own_path_m] == pytest.approx(8000.0, rel=1e-9)
     assert twin.state[0, S.arrival_time_s] == pytest.approx(8000.0 / (

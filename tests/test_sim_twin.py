@@ -77,7 +77,7 @@ def test_reset_and_episode_match_twin():
     assert_flags_equal(sim.flags, twin.flags, what="fly-out: ")
     assert_state_close(sim.state, twin.state, scale=40.0, what="fly-out: ")
     assert_obs_close(sim.obs, twin.obs, twin.state, atol=1e-4, what="fly-out: ")
-    assert (sim.flags[:, F.phase] == Phase.FLYOUT).any() or (sim.flags[:, F.phase] == Phase.ARRIVED).any()
+    assert (sim.flags[:, F.phase] == Phase.FLYOUT).any() or (sim.flags[:, F.phase] == Phase.FLYOUT_DONE).any()
 
 
 def test_power_kernel_matches_numpy_model():

@@ -15,7 +15,7 @@
  *   STEP   (phase == CONNECTED): off = action[i] - center; own_x += off; own_y += own_airspeed*dt;
  *                      time_s += dt; steps += 1; offset_deg = off; reward = -0.01*|off|;
  *                      obs as above; after TRIVIAL_STEPS steps: phase = ENDED, terminated = 1
- *   FLYOUT (mask[i], phase ENDED or FLYOUT): phase = ARRIVED
+ *   FLYOUT (mask[i], phase ENDED or FLYOUT): phase = FLYOUT_DONE
  * All arithmetic in float32, so a NumPy float32 twin reproduces it bit for bit.
  *
  * Faults: the agent dying is noticed within 50 ms (pipe hang-up, or its pid gone); the
@@ -50,7 +50,7 @@
 enum { HELLO = 1, WELCOME = 2, REFUSE = 3, RESET = 4, STEP = 5, FLYOUT = 6, PING = 7, SHUTDOWN = 8,
        DONE = 9, ERROR = 10 };
 enum { FLAG_VALIDATE = 1 };
-enum { PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_ARRIVED = 5 };
+enum { PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_FLYOUT_DONE = 5 };
 enum { EXIT_OK = 0, EXIT_STARTUP = 2, EXIT_PEER = 3, EXIT_HANDSHAKE = 4 };
 
 /* ------------------------------------------------------------------ files, cleanup --- */
@@ -461,7 +461,7 @@ int main(int argc, char **argv) {
         } else if (m.type == FLYOUT) {
             for (unsigned long i = 0; i < B; i++) {
                 int32_t *f = flags + i * NF;
-                if (mask[i] && (f[f_ph] == PHASE_ENDED || f[f_ph] == PHASE_FLYOUT)) f[f_ph] = PHASE_ARRIVED;
+                if (mask[i] && (f[f_ph] == PHASE_ENDED || f[f_ph] == PHASE_FLYOUT)) f[f_ph] = PHASE_FLYOUT_DONE;
             }
         } else if (m.type != PING && m.type != SHUTDOWN) {
             snprintf(err, sizeof err, "ProtocolError: unexpected message type %u during the session", m.type);
