@@ -305,11 +305,11 @@ def first_scenario_tracks(val_set, cfg, policy, device) -> dict:
     rollout.run(sim, val_set.select([0]), policy, flyout=True, on_event=hook)
     t = val_set.table[0]
     # the routes were flown straight from the origins up to the connection
-    rows.insert(0, (0.0, t[0], t[1], t[6], t[7], 0.0, False))
+    rows.insert(0, (0.0, t[S.own_x0], t[S.own_y0], t[S.intr_x0], t[S.intr_y0], 0.0, False))
     a = np.array(rows, dtype=np.float64)
     return {"time_s": a[:, 0], "own_xy": a[:, 1:3], "intr_xy": a[:, 3:5], "offset_deg": a[:, 5],
-            "connected": a[:, 6] > 0, "own_dest": val_set.table[0, 2:4], "intr_dest": val_set.table[0, 8:10],
-            "own_start": val_set.table[0, 0:2], "intr_start": val_set.table[0, 6:8]}
+            "connected": a[:, 6] > 0, "own_dest": t[[S.own_xd, S.own_yd]], "intr_dest": t[[S.intr_xd, S.intr_yd]],
+            "own_start": t[[S.own_x0, S.own_y0]], "intr_start": t[[S.intr_x0, S.intr_y0]]}
 
 
 def train(cfg: TrainConfig, out_dir=None, *, resume=False, progress=True) -> dict:
