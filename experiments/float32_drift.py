@@ -60,7 +60,7 @@ def twin_outcomes(es, rows, actions):
     return out
 
 
-def measure(name, count):
+def measure(name, count, deltas):
     es = evalsets.get(name, count)
     n = len(es)
     sim = fe3lite.Simulator(n, es.sim_config)
@@ -74,7 +74,7 @@ def measure(name, count):
            "flips": {k: 0 for k in OUTCOMES}, "flips_chosen": {k: 0 for k in OUTCOMES}, "episode_length_differs": 0}
     sep_diff, pos_diff, chosen_sep = [], [], []
     k_idx = np.arange(len(r))
-    for delta in (0, -1, 1):
+    for delta in deltas:
         act = np.clip(chosen + delta, 0, n_act - 1)
         tw = twin_outcomes(es, r, act)
         kern = {k: getattr(res, k).cpu().numpy()[k_idx, act] for k in OUTCOMES}
@@ -108,6 +108,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sets", default=",".join(evalsets.NAMES), help="comma-separated evaluation set names")
     ap.add_argument("--count", type=int, default=200, help="scenarios per set (its first COUNT)")
+    ap.add_argument("--chosen-only", action="store_true", help="fly only the chosen offset through the twin")
     args = ap.parse_args()
     names = [s for s in args.sets.split(",") if s]
     if args.count < 1 or not names:
@@ -115,20 +116,26 @@ def main():
     rt = fe3lite.runtime.init("cpu")          # the twin comparison is a CPU-backend property
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    results = [measure(n, args.count) for n in names]
+    deltas = (0,) if args.chosen_only else (0, -1, 1)
     print("outcomes that differ between the float32 kernels and the float64 twin, on the exhaustive search's "
-          "chosen offset and its two neighbours (3 manoeuvres per connected scenario)")
+          + ("chosen offset" if args.chosen_only else "chosen offset and its two neighbours (3 manoeuvres per "
+             "connected scenario)"))
     print(f"| {'set':<17} | {'manoeuvres':>10} | " + " | ".join(f"{k:>10}" for k in OUTCOMES)
           + " | episode length | chosen min sep (m) min/med/max | sep drift med/max (m) | end pos drift med/max (m)   |")
-    print(f"|{'-' * 19}|{'-' * 12}|" + "|".join("-" * 12 for _ in OUTCOMES) + f"|{'-' * 16}|{'-' * 32}|{'-' * 23}|{'-' * 29}|")
-    for r in results:
+    print(f"|{'-' * 19}|{'-' * 12}|" + "|".join("-" * 12 for _ in OUTCOMES)
+          + f"|{'-' * 16}|{'-' * 32}|{'-' * 23}|{'-' * 29}|", flush=True)
+    results = []
+    for name in names:
+        r = measure(name, args.count, deltas)
+        results.append(r)
         s = r["chosen_min_sep_m"]
         print(f"| {r['set']:<17} | {r['actions_checked']:>10} | "
               + " | ".join(f"{r['flips'][k]:>10}" for k in OUTCOMES)
               + f" | {r['episode_length_differs']:>14}"
               + f" | {s[0]:.2f} / {s[1]:.2f} / {s[2]:.2f}".ljust(33)
               + f"| {r['min_sep_drift_m_median']:.4f} / {r['min_sep_drift_m_max']:.4f}".ljust(24)
-              + f"| {r['end_position_drift_m_median']:.4f} / {r['end_position_drift_m_max']:.4f}".ljust(30) + "|")
+              + f"| {r['end_position_drift_m_median']:.4f} / {r['end_position_drift_m_max']:.4f}".ljust(30) + "|",
+              flush=True)
     record = {"bench": "float32_drift", "machine": fe3lite.runtime.machine(), "backend": rt.backend,
               "versions": fe3lite.runtime.versions(), "count": args.count, "results": results,
               "wall_s": time.perf_counter() - t0}

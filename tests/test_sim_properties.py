@@ -178,7 +178,8 @@ def test_turn_load_energy_lies_between_straight_and_full_rate_power(pp, acts):
 def test_path_length_matches_the_positions(pp, acts):
     """Each step's ground track is at least the straight distance between its end points and
     at most ground speed x time; holding a settled heading it is exactly that distance; the
-    whole path is at least the distance from the start."""
+    whole path is at least the distance from the start, and the fly-out's at least the
+    distance left to the destination, where it ends."""
     params, seed = pp
     sim = fe3lite.Simulator(1)
     sim.reset(fe3lite.generate("paper", 1, seed=seed, params=params))
@@ -202,6 +203,14 @@ def test_path_length_matches_the_positions(pp, acts):
         k += 1
     p = sim.state[0].double()
     assert float(p[S.own_path_m]) >= float(torch.dist(p[[S.own_x, S.own_y]], start)) - 1e-2
+    if int(sim.phase[0]) == Phase.ENDED:
+        # the fly-out goes all the way: a ground track at least as long as the distance left
+        left, path0 = float(p[S.dist_to_dest_m]), float(p[S.own_path_m])
+        sim.flyout()
+        q = sim.state[0].double()
+        assert int(sim.flags[0, F.own_arrived]) == 1
+        assert torch.equal(q[[S.own_x, S.own_y]], q[[S.own_xd, S.own_yd]])
+        assert float(q[S.own_path_m]) - path0 >= left - 1e-2
 
 
 # ------------------------------------------------------------------ detection ---------
