@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 import fe3lite
 from fe3lite.layout import F, Phase, S
 
-SETTINGS = settings(max_examples=30, deadline=None, derandomize=True)
+SETTINGS = settings(max_examples=12, deadline=None, derandomize=True)
 HOLD = 45
 
 

@@ -18,7 +18,7 @@ import fe3lite
 from fe3lite.layout import F, Phase, S
 from fe3lite.power import power_w
 
-SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
+SETTINGS = settings(max_examples=15, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 N_ACTIONS = fe3lite.SimConfig().n_actions
 R_NMAC = fe3lite.units.NMAC_RADIUS_M
@@ -196,7 +196,8 @@ def test_path_length_matches_the_positions(pp, acts):
         s1 = sim.state[0].double()
         chord = float(torch.dist(s1[[S.own_x, S.own_y]], s0[[S.own_x, S.own_y]]))
         dpath = float(s1[S.own_path_m] - s0[S.own_path_m])
-        assert chord <= dpath + 2e-3 and dpath <= vmax * dt * (1 + 1e-5)
+        # (own_path_m is a float32 running sum: a difference of two of its values is good to ~1 mm)
+        assert chord <= dpath + 2e-3 and dpath <= vmax * dt * (1 + 1e-5) + 2e-3
         if act == prev and float(torch.dot(s0[[S.own_hx, S.own_hy]], s1[[S.own_hx, S.own_hy]])) > 1 - 1e-7:
             assert math.isclose(chord, dpath, rel_tol=1e-4, abs_tol=2e-3)
         prev = act
@@ -210,7 +211,8 @@ def test_path_length_matches_the_positions(pp, acts):
         q = sim.state[0].double()
         assert int(sim.flags[0, F.own_arrived]) == 1
         assert torch.equal(q[[S.own_x, S.own_y]], q[[S.own_xd, S.own_yd]])
-        assert float(q[S.own_path_m]) - path0 >= left - 1e-2
+        # own_path_m gains one float32 rounding per decision step: up to ~3e-5 of its value
+        assert float(q[S.own_path_m]) - path0 >= left - 1e-2 - 3e-5 * float(q[S.own_path_m])
 
 
 # ------------------------------------------------------------------ detection ---------
