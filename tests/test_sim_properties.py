@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import fe3lite
@@ -33,7 +33,8 @@ def paper_params(draw, wind=True):
 
     p = {"relative_heading_deg": pair(20.0, 160.0), "own_speed_m_s": pair(10.0, 30.0),
          "intruder_speed_m_s": pair(10.0, 30.0), "crossing_time_offset_s": pair(-7.0, 7.0),
-         "altitude_offset_m": pair(-25.0, 25.0), "wind_speed_m_s": pair(0.0, 6.0) if wind else [0.0, 0.0]}
+         "altitude_offset_m": pair(-25.0, 25.0), "wind_speed_m_s": pair(0.0, 6.0) if wind else [0.0, 0.0],
+         "side": draw(st.sampled_from(["right", "left"]))}
     return p, draw(st.integers(0, 2 ** 32))
 
 
@@ -174,14 +175,17 @@ def test_turn_load_energy_lies_between_straight_and_full_rate_power(pp, acts):
 
 # ------------------------------------------------------------------ path length -------
 @SETTINGS
-@given(paper_params(), actions(10))
-def test_path_length_matches_the_positions(pp, acts):
+@given(paper_params(), actions(10), st.sampled_from([90.0, 180.0]))
+# a late detection held at -45 deg: the fly-out starts by turning back (the case where an
+# arrival test that ignores the turn would put the ownship on its destination at once)
+@example(({"relative_heading_deg": [60.0, 60.0]}, 0), [0] * 10, 90.0)
+def test_path_length_matches_the_positions(pp, acts, lookahead):
     """Each step's ground track is at least the straight distance between its end points and
     at most ground speed x time; holding a settled heading it is exactly that distance; the
     whole path is at least the distance from the start, and the fly-out's at least the
     distance left to the destination, where it ends."""
     params, seed = pp
-    sim = fe3lite.Simulator(1)
+    sim = fe3lite.Simulator(1, fe3lite.SimConfig(lookahead_s=lookahead))
     sim.reset(fe3lite.generate("paper", 1, seed=seed, params=params))
     st0 = sim.state[0].double()
     start = st0[[S.own_x0, S.own_y0]]
