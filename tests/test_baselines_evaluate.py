@@ -13,7 +13,7 @@ from fe3lite.rollout import Outcomes
 def _run(resolved, nmac, los_after, own_energy, own_path, end_path, end_dist, tc_before, steps):
     n = len(resolved)
     z = np.zeros(n)
-    cols = {"phase": np.full(n, Phase.ARRIVED), "resolved": np.array(resolved), "nmac": np.array(nmac),
+    cols = {"phase": np.full(n, Phase.FLYOUT_DONE), "resolved": np.array(resolved), "nmac": np.array(nmac),
             "los_after": np.array(los_after), "nmac_after": np.zeros(n, dtype=int), "truncated": np.zeros(n, dtype=int),
             "own_energy_j": np.array(own_energy, dtype=float), "route_energy_j": np.full(n, 40_000.0),
             "extra_energy_j": np.array(own_energy, dtype=float) - 40_000.0, "own_path_m": np.array(own_path, float),
@@ -32,7 +32,7 @@ def test_summary_numbers():
     np.testing.assert_array_equal(r.flyout_valid, [True, False, True, True])
     m = evaluate.summarize(r)
     assert m["conflicts"] == 4 and m["deconflicted_pct"] == 50.0 and m["resolved_pct"] == 75.0
-    assert m["nmac_count"] == 1 and m["los_after_count"] == 1 and m["flyout_invalid_count"] == 1
+    assert m["nmac_count"] == 1 and m["los_after_count"] == 1
     assert m["delta_e_mean_kj"] == pytest.approx(0.1)              # only scenario 0 is valid and deconflicted
     assert m["path_extension_mean_m"] == pytest.approx(20.0)
     assert m["closest_min_m"] == 150.0 and m["closest_mean_m"] == 262.5

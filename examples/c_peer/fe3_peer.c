@@ -57,7 +57,7 @@
 enum { HELLO = 1, WELCOME = 2, REFUSE = 3, RESET = 4, STEP = 5, FLYOUT = 6, PING = 7, SHUTDOWN = 8,
        DONE = 9, ERROR = 10 };
 enum { FLAG_VALIDATE = 1 };
-enum { PHASE_APPROACH = 1, PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_ARRIVED = 5,
+enum { PHASE_APPROACH = 1, PHASE_CONNECTED = 2, PHASE_ENDED = 3, PHASE_FLYOUT = 4, PHASE_FLYOUT_DONE = 5,
        PHASE_NO_CONFLICT = 6 };
 enum { EXIT_OK = 0, EXIT_STARTUP = 2, EXIT_PEER = 3, EXIT_HANDSHAKE = 4 };
 
@@ -627,7 +627,7 @@ static void flyout_row(row_t *r, unsigned long max_steps) {
         }
         if (nmac) r->nmac_after = 1;
     }
-    if (r->own_arr || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S) r->phase = PHASE_ARRIVED;
+    if (r->own_arr || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S) r->phase = PHASE_FLYOUT_DONE;
     detect(r);
 }
 
