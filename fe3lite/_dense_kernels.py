@@ -72,7 +72,7 @@ def uniform(seed, slot, flight, draw):
 
 
 @ti.func
-def spawn(prm: ti.template(), pwr: ti.template(), ac: ti.template(), acf: ti.template(), i, seed, along):
+def spawn(prm: ti.template(), ptab: ti.template(), ac: ti.template(), acf: ti.template(), i, seed, along):
     """Start flight ``acf[i, flight]`` of slot i: origin uniform in the sector, course uniform,
     route length uniform in [route_min, route_max], destination kept inside the sector (the
     route is reversed, then shortened, when it would leave). ``along`` > 0 places the aircraft
@@ -124,6 +124,16 @@ def begin_flight(ac: ti.template(), acf: ti.template(), i):
     acf[i, AF.n_los] = 0
     for k in ti.static(range(LOS_SLOTS)):
         acf[i, AF.los_j0 + k] = -1
+
+
+@ti.func
+def power_at(ptab: ti.template(), prm: ti.template(), speed):
+    """Power required (W) in level flight at ``speed``: linear interpolation in the table of
+    the power model (``power.power_w``) that ``DenseSim`` builds over [0, speed_max]."""
+    x = ti.min(ti.max(speed * prm[DP.power_inv_step], 0.0), ti.cast(ptab.shape[0] - 1, ti.f32) - 1e-3)
+    k = ti.cast(ti.floor(x), ti.i32)
+    w = x - ti.cast(k, ti.f32)
+    return ptab[k] * (1.0 - w) + ptab[k + 1] * w
 
 
 @ti.func
@@ -204,18 +214,24 @@ def bin_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, count: i32_1d
 
 
 @ti.kernel
-def scatter_kernel(cell: i32_1d, offset: i32_1d, order: i32_1d):
-    """Counting sort: ``offset`` holds each cell's end on entry and its start on return."""
+def scatter_kernel(ac: f32_2d, cell: i32_1d, offset: i32_1d, order: i32_1d, srt: f32_2d):
+    """Counting sort: ``offset`` holds each cell's end on entry and its start on return;
+    ``srt`` gets the kinematic state in sorted order, so the pair loops read contiguous rows."""
     for i in range(cell.shape[0]):
         c = cell[i]
         if c >= 0:
             k = ti.atomic_sub(offset[c], 1) - 1
             order[k] = i
+            srt[k, 0] = ac[i, AI.x]
+            srt[k, 1] = ac[i, AI.y]
+            srt[k, 2] = ac[i, AI.vx]
+            srt[k, 3] = ac[i, AI.vy]
+            srt[k, 4] = ac[i, AI.z]
 
 
 @ti.kernel
 def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32_1d, count: i32_1d,
-                  order: i32_1d, met: i64_1d, obs: f32_2d, pairs: i32_2d, record: ti.template()):
+                  order: i32_1d, srt: f32_2d, met: i64_1d, obs: f32_2d, pairs: i32_2d, record: ti.template()):
     """Detection and resolution vectors of every airborne aircraft (see module docstring)."""
     rpz = prm[DP.rpz]
     hpz = prm[DP.hpz]
@@ -225,6 +241,7 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
     nx = ti.cast(prm[DP.grid_nx], ti.i32)
     ny = ti.cast(prm[DP.grid_ny], ti.i32)
     cap = pairs.shape[0]
+    reach2 = prm[DP.reach] * prm[DP.reach]
     for i in range(ac.shape[0]):
         if acf[i, AF.airborne] == 1:
             c0 = cell[i]
@@ -236,7 +253,10 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
             t_in_best = INF
             t_cpa_best = 0.0
             d_cpa_best = INF
-            min_sep = INF
+            min_rr = INF
+            po = vec2(ac[i, AI.x], ac[i, AI.y])
+            vo = vec2(ac[i, AI.vx], ac[i, AI.vy])
+            zi = ac[i, AI.z]
             dvx = ti.i64(0)
             dvy = ti.i64(0)
             onsets = 0
@@ -258,11 +278,20 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
                             j = order[k]
                             if j == i:
                                 continue
-                            r, v, dz = pair_geometry(ac, i, j)
+                            r = vec2(srt[k, 0] - po[0], srt[k, 1] - po[1])
+                            dz = srt[k, 4] - zi
+                            rr = r.dot(r)
+                            min_rr = ti.min(min_rr, rr)
+                            if ti.abs(dz) >= hpz or (rr > reach2 and j != hold):
+                                continue              # altitudes are held / beyond any pair's reach
+                            v = vec2(srt[k, 2] - vo[0], srt[k, 3] - vo[1])
+                            # cheap reject: a conflict within the look-ahead needs |r| <= R + |v| T
+                            lim = (rpz + ti.sqrt(v.dot(v)) * look) * 1.00001 + 1e-3
+                            if rr > lim * lim and j != hold:
+                                continue
                             t_cpa, d_cpa, t_in, t_out, conflict = K.cpa_detect(r, v, dz, 0.0, rpz, hpz, look, INF)
-                            dist = r.norm()
-                            min_sep = ti.min(min_sep, dist)
-                            los = dist < rpz and ti.abs(dz) < hpz
+                            dist = ti.sqrt(rr)
+                            los = dist < rpz
                             if j == hold and (t_cpa > 0.0 or dist < rpz_m):
                                 hold_keep = 1
                             if conflict:
@@ -282,7 +311,7 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
                             if i < j:
                                 was_conf = False
                                 was_los = False
-                                if prev_i == 1 and acf[j, AF.prev_valid] == 1:
+                                if (conflict or los) and prev_i == 1 and acf[j, AF.prev_valid] == 1:
                                     pr, pv = prev_pair_geometry(ac, i, j)
                                     _a, _b, _c, _d, was_conf = K.cpa_detect(pr, pv, dz, 0.0, rpz, hpz, look, INF)
                                     was_los = pr.norm() < rpz and ti.abs(dz) < hpz
@@ -343,8 +372,6 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
                 ti.atomic_max(met[MI.severity_max_u], sev_max)
             # a new urgent intruder: freeze the conflict point and the side it comes from
             if urgent >= 0 and urgent != acf[i, AF.urgent]:
-                po = vec2(ac[i, AI.x], ac[i, AI.y])
-                vo = vec2(ac[i, AI.vx], ac[i, AI.vy])
                 cp = po + vo * ti.max(t_cpa_best, 0.0)
                 ac[i, AI.cp_x] = cp[0]
                 ac[i, AI.cp_y] = cp[1]
@@ -357,7 +384,7 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
             ac[i, AI.t_in_s] = t_in_best
             ac[i, AI.t_cpa_s] = t_cpa_best
             ac[i, AI.d_cpa_m] = d_cpa_best
-            ac[i, AI.min_sep_m] = min_sep
+            ac[i, AI.min_sep_m] = ti.sqrt(min_rr)
             # the command for the next advance
             mode = 0
             if resolver != 0 and n_conf > 0:
@@ -379,13 +406,14 @@ def detect_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, cell: i32_1d, start: i32
 
 
 @ti.kernel
-def advance_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, action: i32_1d, met: i64_1d,
+def advance_kernel(prm: f32_1d, ptab: f32_1d, ac: f32_2d, acf: i32_2d, action: i32_1d, met: i64_1d,
                    cell: i32_1d, count: i32_1d, seed: ti.i32):
     """Fly every slot one step, despawn arrivals, spawn due flights, bin for the next step."""
     dt = prm[DP.dt]
     vmin = prm[DP.speed_min]
     vmax = prm[DP.speed_max]
-    turn_max = prm[DP.turn_max]
+    turn_cos = prm[DP.turn_cos]
+    turn_sin = prm[DP.turn_sin]
     dv_max = prm[DP.accel_max] * dt
     nx = ti.cast(prm[DP.grid_nx], ti.i32)
     center = ti.cast(prm[DP.center_action], ti.i32)
@@ -414,14 +442,12 @@ def advance_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, action: i3
             s_cmd = ti.min(ti.max(cmd.norm(), vmin), vmax)
             s_now = v.norm()
             s_new = s_now + ti.min(ti.max(s_cmd - s_now, -dv_max), dv_max)
-            # course: turned toward the command by at most turn_max per step
+            # course: turned toward the command by at most the turn rate per step
             h = v / ti.max(s_now, 1e-6)
-            if s_now < 1e-6:
-                h = cmd / ti.max(cmd.norm(), 1e-6)
             c_hat = cmd / ti.max(cmd.norm(), 1e-6)
-            ang = ti.atan2(h[0] * c_hat[1] - h[1] * c_hat[0], h.dot(c_hat))   # counter-clockwise positive
-            ang = ti.min(ti.max(ang, -turn_max), turn_max)
-            h = vec2(h[0] * ti.cos(ang) - h[1] * ti.sin(ang), h[0] * ti.sin(ang) + h[1] * ti.cos(ang))
+            if s_now < 1e-6:
+                h = c_hat
+            h, _dot, _cross, _limited = K.rotate_toward(h, c_hat, turn_cos, turn_sin)
             v_new = h * s_new
             ac[i, AI.prev_x] = p[0]
             ac[i, AI.prev_y] = p[1]
@@ -445,11 +471,11 @@ def advance_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, action: i3
             ac[i, AI.vy] = v_new[1]
             dt_used = dt * frac
             ac[i, AI.path_m] += ti.min(step_len, remaining)
-            ac[i, AI.energy_j] += K.power_w(pwr, s_new, 0.0, 0.0) * dt_used
+            ac[i, AI.energy_j] += power_at(ptab, prm, s_new) * dt_used
             ac[i, AI.flight_time_s] += dt
             if arrived:
                 route = ac[i, AI.route_m]
-                p_cruise = K.power_w(pwr, cruise, 0.0, 0.0)
+                p_cruise = power_at(ptab, prm, cruise)
                 ti.atomic_add(met[MI.despawned], ti.i64(1))
                 ti.atomic_add(met[MI.route_mm], ti.cast(ti.round(route * 1e3), ti.i64))
                 ti.atomic_add(met[MI.path_mm], ti.cast(ti.round(ac[i, AI.path_m] * 1e3), ti.i64))
@@ -467,7 +493,7 @@ def advance_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, action: i3
         elif prm[DP.respawn] > 0.5:
             ac[i, AI.ground_s] -= dt
             if ac[i, AI.ground_s] <= 0.0:
-                spawn(prm, pwr, ac, acf, i, seed, 0.0)
+                spawn(prm, ptab, ac, acf, i, seed, 0.0)
                 ti.atomic_add(met[MI.spawned], ti.i64(1))
         if acf[i, AF.airborne] == 1:
             cx, cy = cell_of(prm, vec2(ac[i, AI.x], ac[i, AI.y]))
@@ -478,9 +504,9 @@ def advance_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, action: i3
 
 
 @ti.kernel
-def fill_kernel(prm: f32_1d, pwr: f32_1d, ac: f32_2d, acf: i32_2d, seed: ti.i32):
+def fill_kernel(prm: f32_1d, ptab: f32_1d, ac: f32_2d, acf: i32_2d, seed: ti.i32):
     """Continuous traffic at reset: every slot airborne on its first flight, placed a uniform
     fraction of the way along its route (so the sector starts near its steady state)."""
     for i in range(ac.shape[0]):
         acf[i, AF.flight] = 0
-        spawn(prm, pwr, ac, acf, i, seed, 0.98 * uniform(seed, i, 0, 6))
+        spawn(prm, ptab, ac, acf, i, seed, 0.98 * uniform(seed, i, 0, 6))

@@ -27,15 +27,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import params as _params
 from . import runtime, units
-from .config import ConfigError, PowerConfig, SimConfig
+from .config import ConfigError, PowerConfig
+from .power import power_w
 from .dense_layout import AC, ACF, DPARAMS, LOS_SLOTS, METRICS, OBS_BOUNDS, RESOLVERS, AF, AI, DP, MI
 from .scenarios import uniform
 
 MAX_AIRCRAFT = 1_000_000
 MAX_DENSITY_PER_KM2 = 100.0
 MAX_CELLS_PER_AXIS = 4096
+POWER_TABLE = 1024           # entries of the level-flight power table over [0, speed_max]
 CELL_SLACK = 1.001            # cells a little wider than the reach: float32 rounding never loses a pair
 
 
@@ -278,11 +279,13 @@ class DenseSim:
         self.action = torch.full((n,), cfg.n_actions // 2, dtype=torch.int32, device=dev)
         self.cell = torch.full((n,), -1, dtype=torch.int32, device=dev)
         self.order = torch.zeros(n, dtype=torch.int32, device=dev)
+        self.srt = torch.zeros(n, 5, dtype=torch.float32, device=dev)
         self.count = torch.zeros(self.n_cells, dtype=torch.int32, device=dev)
         self.offset = torch.zeros(self.n_cells, dtype=torch.int32, device=dev)
         self._no_pairs = torch.zeros(1, 2, dtype=torch.int32, device=dev)
         self.prm = torch.tensor(self._pack(), dtype=torch.float32, device=dev)
-        self.pwr = torch.tensor(_params.pack(SimConfig(power=cfg.power)), dtype=torch.float32, device=dev)
+        speeds = np.linspace(0.0, cfg.speed_max_m_s, POWER_TABLE)
+        self.ptab = torch.tensor(power_w(speeds, config=cfg.power), dtype=torch.float32, device=dev)
         self.reset()
 
     # -------------------------------------------------------------- setup ---
@@ -321,7 +324,10 @@ class DenseSim:
             "dt": cfg.dt_s, "rpz": cfg.protected_radius_m, "hpz": cfg.protected_height_m, "lookahead": cfg.lookahead_s,
             "resolver": RESOLVERS.index(cfg.resolver), "mvp_margin": cfg.mvp_margin,
             "speed_min": cfg.speed_min_m_s, "speed_max": cfg.speed_max_m_s,
-            "turn_max": math.radians(cfg.max_turn_rate_deg_s) * cfg.dt_s, "accel_max": cfg.max_accel_m_s2,
+            "turn_cos": math.cos(min(math.radians(cfg.max_turn_rate_deg_s) * cfg.dt_s, math.pi)),
+            "turn_sin": math.sin(min(math.radians(cfg.max_turn_rate_deg_s) * cfg.dt_s, math.pi)),
+            "accel_max": cfg.max_accel_m_s2, "power_inv_step": (POWER_TABLE - 1) / cfg.speed_max_m_s,
+            "reach": cfg.reach_m * CELL_SLACK + 1.0,
             "arrival_radius": cfg.arrival_radius_m, "respawn": 1.0 if tc is not None else 0.0,
             "sector_x0": self.sector[0], "sector_y0": self.sector[1], "sector_x1": self.sector[2],
             "sector_y1": self.sector[3],
@@ -358,14 +364,14 @@ class DenseSim:
             self.acf[:, AF.airborne] = 1
             self.acf[:, AF.flight] = 1
         else:
-            self._dk.fill_kernel(self.prm, self.pwr, self.ac, self.acf, self.seed)
+            self._dk.fill_kernel(self.prm, self.ptab, self.ac, self.acf, self.seed)
         self.count.zero_()
         self._dk.bin_kernel(self.prm, self.ac, self.acf, self.cell, self.count)
 
     # -------------------------------------------------------------- stepping ---
     def _sort(self):
         torch.cumsum(self.count, 0, dtype=torch.int32, out=self.offset)
-        self._dk.scatter_kernel(self.cell, self.offset, self.order)      # offset -> cell starts
+        self._dk.scatter_kernel(self.ac, self.cell, self.offset, self.order, self.srt)      # offset -> cell starts
 
     def step(self, steps: int = 1, policy=None):
         """Advance ``steps`` steps: sort into cells, detect (and resolve), fly."""
@@ -377,12 +383,12 @@ class DenseSim:
         dk = self._dk
         for _ in range(steps):
             self._sort()
-            dk.detect_kernel(self.prm, self.ac, self.acf, self.cell, self.offset, self.count, self.order, self.met,
+            dk.detect_kernel(self.prm, self.ac, self.acf, self.cell, self.offset, self.count, self.order, self.srt, self.met,
                              self.obs, self._no_pairs, False)
             if self.config.resolver == "policy":
                 self._decide(policy)
             self.count.zero_()
-            dk.advance_kernel(self.prm, self.pwr, self.ac, self.acf, self.action, self.met, self.cell, self.count,
+            dk.advance_kernel(self.prm, self.ptab, self.ac, self.acf, self.action, self.met, self.cell, self.count,
                               self.seed)
 
     @torch.no_grad()
@@ -416,7 +422,7 @@ class DenseSim:
             pairs = torch.zeros(cap, 2, dtype=torch.int32, device=self.device)
             met[MI.pairs_found] = 0
             self._sort()
-            self._dk.detect_kernel(self.prm, ac, acf, self.cell, self.offset, self.count, self.order, met,
+            self._dk.detect_kernel(self.prm, ac, acf, self.cell, self.offset, self.count, self.order, self.srt, met,
                                    self.obs, pairs, True)
             found = int(met[MI.pairs_found])
             if found <= cap:

@@ -86,10 +86,10 @@ METRICS = Layout([
 
 # float32 parameter vector of the kernels (one ndarray argument, so a setting never recompiles)
 DPARAMS = Layout([Column(n, "", "") for n in (
-    "dt", "rpz", "hpz", "lookahead", "resolver", "mvp_margin", "speed_min", "speed_max", "turn_max",
+    "dt", "rpz", "hpz", "lookahead", "resolver", "mvp_margin", "speed_min", "speed_max", "turn_cos", "turn_sin",
     "accel_max", "arrival_radius", "respawn", "sector_x0", "sector_y0", "sector_x1", "sector_y1",
     "route_min", "route_max", "ground_mean", "altitude", "cruise",
-    "grid_x0", "grid_y0", "grid_inv_cell", "grid_nx", "grid_ny", "n_actions", "center_action", "offset_step_rad",
+    "grid_x0", "grid_y0", "grid_inv_cell", "grid_nx", "grid_ny", "n_actions", "center_action", "offset_step_rad", "power_inv_step", "reach",
 )])
 
 RESOLVERS = ("none", "mvp", "policy")
