@@ -301,7 +301,7 @@ class DenseSim:
             if not np.isfinite(a).all():
                 raise ConfigError(f"Traffic.{f}: contains NaN or inf at aircraft {int(np.argmin(np.isfinite(a)))}")
         speed = np.hypot(t.vx, t.vy)
-        bad = np.flatnonzero((speed > cfg.speed_max_m_s) | (speed <= 0))
+        bad = np.flatnonzero((speed > cfg.speed_max_m_s * (1 + 1e-6)) | (speed <= 0))
         if bad.size:
             raise ConfigError(f"Traffic: speed of aircraft {int(bad[0])} is {speed[bad[0]]:.3f} m/s; every speed must "
                               f"be in (0, DenseConfig.speed_max_m_s={cfg.speed_max_m_s}] m/s")
