@@ -276,12 +276,9 @@ class DenseSim:
         self.acf = torch.zeros(n, len(ACF), dtype=torch.int32, device=dev)
         self.met = torch.zeros(len(METRICS), dtype=torch.int64, device=dev)
         self.obs = torch.zeros(n, len(OBS_BOUNDS), dtype=torch.float32, device=dev)
-        self.action = torch.full((n,), cfg.n_actions // 2, dtype=torch.int32, device=dev)
-        self.cell = torch.full((n,), -1, dtype=torch.int32, device=dev)
-        self.order = torch.zeros(n, dtype=torch.int32, device=dev)
+        self.idx = torch.full((n, 2), -1, dtype=torch.int32, device=dev)     # cell of aircraft i, slot k's aircraft
+        self.grid = torch.zeros(self.n_cells, 2, dtype=torch.int32, device=dev)  # cell start (after sort), count
         self.srt = torch.zeros(n, 5, dtype=torch.float32, device=dev)
-        self.count = torch.zeros(self.n_cells, dtype=torch.int32, device=dev)
-        self.offset = torch.zeros(self.n_cells, dtype=torch.int32, device=dev)
         self._no_pairs = torch.zeros(1, 2, dtype=torch.int32, device=dev)
         self.prm = torch.tensor(self._pack(), dtype=torch.float32, device=dev)
         speeds = np.linspace(0.0, cfg.speed_max_m_s, POWER_TABLE)
@@ -365,13 +362,13 @@ class DenseSim:
             self.acf[:, AF.flight] = 1
         else:
             self._dk.fill_kernel(self.prm, self.ptab, self.ac, self.acf, self.seed)
-        self.count.zero_()
-        self._dk.bin_kernel(self.prm, self.ac, self.acf, self.cell, self.count)
+        self.acf[:, AF.action] = self.config.n_actions // 2
+        self._dk.bin_kernel(self.prm, self.ac, self.acf, self.idx, self.grid)
 
     # -------------------------------------------------------------- stepping ---
-    def _sort(self):
-        torch.cumsum(self.count, 0, dtype=torch.int32, out=self.offset)
-        self._dk.scatter_kernel(self.ac, self.cell, self.offset, self.order, self.srt)      # offset -> cell starts
+    def _launch(self, ac, acf, met, pairs, *, detect, advance, record=False):
+        self._dk.step_kernel(self.prm, self.ptab, ac, acf, self.idx, self.grid, self.srt, met, self.obs, pairs,
+                             self.seed, detect, advance, record)
 
     def step(self, steps: int = 1, policy=None):
         """Advance ``steps`` steps: sort into cells, detect (and resolve), fly."""
@@ -380,16 +377,14 @@ class DenseSim:
         if self.config.resolver == "policy" and policy is None:
             raise ValueError("policy: DenseConfig.resolver is 'policy', so step() needs policy=<callable on (M, 10) "
                              "observations>")
-        dk = self._dk
+        ac, acf, met, none = self.ac, self.acf, self.met, self._no_pairs
         for _ in range(steps):
-            self._sort()
-            dk.detect_kernel(self.prm, self.ac, self.acf, self.cell, self.offset, self.count, self.order, self.srt, self.met,
-                             self.obs, self._no_pairs, False)
             if self.config.resolver == "policy":
+                self._launch(ac, acf, met, none, detect=True, advance=False)
                 self._decide(policy)
-            self.count.zero_()
-            dk.advance_kernel(self.prm, self.ptab, self.ac, self.acf, self.action, self.met, self.cell, self.count,
-                              self.seed)
+                self._launch(ac, acf, met, none, detect=False, advance=True)
+            else:
+                self._launch(ac, acf, met, none, detect=True, advance=True)
 
     @torch.no_grad()
     def _decide(self, policy):
@@ -408,8 +403,7 @@ class DenseSim:
         if bool(((out < 0) | (out >= na)).any()):
             raise PolicyError(f"policy output: action indices must be in 0..{na - 1}, got "
                               f"{int(out.min())}..{int(out.max())}")
-        self.action[rows] = out.to(device=self.device, dtype=torch.int32)
-        self.acf[rows, AF.action] = self.action[rows]
+        self.acf[rows, AF.action] = out.to(device=self.device, dtype=torch.int32)
 
     # -------------------------------------------------------------- reading ---
     def conflict_pairs(self) -> np.ndarray:
@@ -421,9 +415,7 @@ class DenseSim:
         while True:
             pairs = torch.zeros(cap, 2, dtype=torch.int32, device=self.device)
             met[MI.pairs_found] = 0
-            self._sort()
-            self._dk.detect_kernel(self.prm, ac, acf, self.cell, self.offset, self.count, self.order, self.srt, met,
-                                   self.obs, pairs, True)
+            self._launch(ac, acf, met, pairs, detect=True, advance=False, record=True)
             found = int(met[MI.pairs_found])
             if found <= cap:
                 break

@@ -92,7 +92,7 @@ def test_grid_is_used_and_pairs_span_cells():
     want, unsure = all_pairs_conflicts(ac[:, :2], ac[:, 3:5], ac[:, 2], cfg.protected_radius_m,
                                        cfg.protected_height_m, 60.0)
     assert len(want) > 20 and got - unsure == want - unsure
-    cell = sim.cell.numpy()
+    cell = sim.idx[:, 0].numpy()
     assert any(cell[i] != cell[j] for i, j in want)
 
 
