@@ -89,16 +89,18 @@ def main(argv=None):
         raise SystemExit("--pairs-at > 0 with MVP would report pairs of resolved traffic; use --reso OFF")
     for _ in range(args.warmup):
         bs.sim.step()
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(args.steps):
             bs.sim.step()
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         rates.append(n * args.steps / wall)
+        cpu_rates.append(n * args.steps / max(cpu, 1e-9))
     rates.sort()
+    cpu_rates.sort()
     info.update({"steps": args.steps, "repeats": args.repeats, "aircraft_steps_per_s": rates[len(rates) // 2],
-                 "aircraft_steps_per_s_all": rates, "pairs": pairs, "ntraf_end": int(bs.traf.ntraf),
+                 "aircraft_steps_per_s_all": rates, "aircraft_steps_per_cpu_s": cpu_rates[len(cpu_rates) // 2], "pairs": pairs, "ntraf_end": int(bs.traf.ntraf),
                  "confpairs_all": len(bs.traf.cd.confpairs_all), "lospairs_all": len(bs.traf.cd.lospairs_all)})
     print(json.dumps(info))
 

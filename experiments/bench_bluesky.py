@@ -75,14 +75,15 @@ def _parser():
 def fe3lite_rate(traffic, resolver, steps, repeats):
     sim = dense.DenseSim(dense.DenseConfig(resolver=resolver, lookahead_s=LOOKAHEAD_S), traffic)
     sim.step(3)                                    # compile and warm up
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(repeats):
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim.step(steps)
         sync()
         rates.append(len(traffic) * steps / (time.perf_counter() - t0))
-    return statistics.median(rates), rates
+        cpu_rates.append(len(traffic) * steps / max(time.process_time() - c0, 1e-9))
+    return statistics.median(rates), rates, statistics.median(cpu_rates)
 
 
 def fe3lite_pairs(traffic, after):
@@ -182,8 +183,8 @@ def main(argv=None):
                  hpz_m=HEIGHT_M, lookahead_s=LOOKAHEAD_S)
         row = {"fe3lite": {}, "bluesky": {}, "ratio": {}, "agreement": {}}
         for label, res in (("cd", "none"), ("cd_mvp", "mvp")):
-            med, rates = fe3lite_rate(traffic, res, args.steps, args.repeats)
-            row["fe3lite"][label] = {"aircraft_steps_per_s": med, "all": rates}
+            med, rates, cpu = fe3lite_rate(traffic, res, args.steps, args.repeats)
+            row["fe3lite"][label] = {"aircraft_steps_per_s": med, "all": rates, "aircraft_steps_per_cpu_s": cpu}
         ours = fe3lite_pairs(traffic, args.agree_after)
         if not args.no_bluesky:
             bs_steps = bluesky_steps(n)
@@ -216,16 +217,23 @@ def main(argv=None):
                     best = max(theirs)
                     row["ratio"][label] = row["fe3lite"][label]["aircraft_steps_per_s"] / best
                     row["bluesky"][f"best/{label}"] = best
+                cpu = [v["aircraft_steps_per_cpu_s"] for k, v in row["bluesky"].items()
+                       if k.endswith("/" + label) and isinstance(v, dict) and "aircraft_steps_per_cpu_s" in v]
+                if cpu:
+                    row["ratio"][label + "_cpu_time"] = row["fe3lite"][label]["aircraft_steps_per_cpu_s"] / max(cpu)
         record["n"][str(n)] = row
         _print_row(n, row)
     for n in args.growth:
         traffic = dense.crossing_pairs(n, seed=args.seed, lookahead_s=LOOKAHEAD_S, radius_m=RADIUS_M)
-        med, rates = fe3lite_rate(traffic, "none", args.steps, args.repeats)
-        record["growth"][str(n)] = {"aircraft_steps_per_s": med, "ms_per_step": 1e3 * n / med, "all": rates}
+        med, rates, cpu = fe3lite_rate(traffic, "none", args.steps, args.repeats)
+        record["growth"][str(n)] = {"aircraft_steps_per_s": med, "ms_per_step": 1e3 * n / med, "all": rates,
+                                    "aircraft_steps_per_cpu_s": cpu, "cpu_ms_per_step": 1e3 * n / cpu}
     gs = sorted(record["growth"], key=int)
     for a, b in zip(gs, gs[1:]):
         ra, rb = record["growth"][a], record["growth"][b]
-        record["growth"][f"{a}->{b}"] = {"n_ratio": int(b) / int(a), "step_time_ratio": rb["ms_per_step"] / ra["ms_per_step"]}
+        record["growth"][f"{a}->{b}"] = {"n_ratio": int(b) / int(a),
+                                          "step_time_ratio": rb["ms_per_step"] / ra["ms_per_step"],
+                                          "cpu_step_time_ratio": rb["cpu_ms_per_step"] / ra["cpu_ms_per_step"]}
     if not args.no_bluesky and args.ns:
         npz = os.path.join(tmp, f"traffic_{args.ns[0]}.npz")
         record["pitfalls"]["numpy_2_4"] = probe_numpy24(args.bluesky_cmd, npz, args.bluesky_timeout)
@@ -265,13 +273,15 @@ def _print_summary(record):
         print(f"| {n} | {f['cd']['aircraft_steps_per_s'] / 1e6:.3f} | {f['cd_mvp']['aircraft_steps_per_s'] / 1e6:.3f} | "
               f"{bs_cd / 1e3 if bs_cd else float('nan'):.2f} | {bs_mvp / 1e3 if bs_mvp else float('nan'):.2f} | "
               f"{r.get('cd', float('nan')):.0f}x | {r.get('cd_mvp', float('nan')):.0f}x |")
-    print("| N | fe3lite CD ms/step | M ac-steps/s |")
-    print("|---|---|---|")
+    print("| N | fe3lite CD ms/step (wall) | M ac-steps/s (wall) | CPU ms/step | M ac-steps per CPU-s |")
+    print("|---|---|---|---|---|")
     for n, g in record["growth"].items():
         if "ms_per_step" in g:
-            print(f"| {n} | {g['ms_per_step']:.2f} | {g['aircraft_steps_per_s'] / 1e6:.3f} |")
+            print(f"| {n} | {g['ms_per_step']:.2f} | {g['aircraft_steps_per_s'] / 1e6:.3f} | {g['cpu_ms_per_step']:.2f} | "
+                  f"{g['aircraft_steps_per_cpu_s'] / 1e6:.3f} |")
         else:
-            print(f"| {n} | step time x{g['step_time_ratio']:.2f} for N x{g['n_ratio']:.0f} | |")
+            print(f"| {n} | step time x{g['step_time_ratio']:.2f} for N x{g['n_ratio']:.0f} | | "
+                  f"x{g['cpu_step_time_ratio']:.2f} | |")
     for k, v in record["pitfalls"].items():
         print(f"pitfall {k}: {v}")
 

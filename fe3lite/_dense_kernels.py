@@ -26,8 +26,7 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 import taichi as ti
 
 from . import _kernels as K
-from .dense_layout import AC, ACF, LOS_SLOTS, OBS_BOUNDS, AF, AI, DP, MI
-from .params import EPS_V2
+from .dense_layout import LOS_SLOTS, OBS_BOUNDS, AF, AI, DP, MI
 
 vec2 = ti.math.vec2
 INF = ti.math.inf

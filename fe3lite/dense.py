@@ -29,8 +29,8 @@ import torch
 
 from . import runtime, units
 from .config import ConfigError, PowerConfig
+from .dense_layout import AC, ACF, DPARAMS, LOS_SLOTS, METRICS, OBS_BOUNDS, RESOLVERS, AF, AI, MI
 from .power import power_w
-from .dense_layout import AC, ACF, DPARAMS, LOS_SLOTS, METRICS, OBS_BOUNDS, RESOLVERS, AF, AI, DP, MI
 from .scenarios import uniform
 
 MAX_AIRCRAFT = 1_000_000
@@ -258,9 +258,8 @@ class DenseSim:
             self._check_traffic(self.traffic)
             n = len(self.traffic)
             self.seed = int(self.traffic.source.get("seed", 0)) % (2 ** 31)
-            pts = np.concatenate([np.stack([self.traffic.x, self.traffic.y], 1)], 0)
-            lo, hi = pts.min(0), pts.max(0)
-            sector = (lo[0], lo[1], hi[0], hi[1])
+            t = self.traffic
+            sector = (t.x.min(), t.y.min(), t.x.max(), t.y.max())     # the grid covers the start positions
         else:
             tc = self.traffic
             n = tc.n_aircraft

@@ -36,6 +36,10 @@ def _parser():
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
+        from .dense import is_dense_log, main_dense
+
+        if is_dense_log(args.file):
+            return main_dense(args)
         if args.png or args.list:
             log = read_log(args.file)
             for w in log.warnings:
