@@ -62,7 +62,7 @@ def _parser():
     p.add_argument("--growth", type=int, nargs="+", default=[2000, 20000, 100000], help="fe3lite cost-growth sizes")
     p.add_argument("--steps", type=int, default=30, help="timed fe3lite steps per block")
     p.add_argument("--repeats", type=int, default=5, help="timed blocks (median reported)")
-    p.add_argument("--agree-after", type=int, default=30, help="second agreement snapshot after this many steps")
+    p.add_argument("--agree-after", type=int, default=10, help="second agreement snapshot after this many steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-bluesky", action="store_true", help="time fe3lite only")
     p.add_argument("--bluesky-cmd", default=DEFAULT_BLUESKY, help="command that runs Python with BlueSky installed")
@@ -123,8 +123,8 @@ def bluesky_run(cmd, npz, *, cd, geo, reso, steps, repeats, pairs_at, timeout):
 
 
 def bluesky_steps(n):
-    """Timed BlueSky steps per block: its CD is all-pairs, so large N gets few steps."""
-    return 20 if n <= 500 else 4 if n <= 5000 else 1
+    """Timed BlueSky steps per block and blocks: its CD is all-pairs, so large N gets few."""
+    return (10, 3) if n <= 500 else (3, 2) if n <= 5000 else (1, 1)
 
 
 def agreement(a, b):
@@ -187,23 +187,23 @@ def main(argv=None):
             row["fe3lite"][label] = {"aircraft_steps_per_s": med, "all": rates, "aircraft_steps_per_cpu_s": cpu}
         ours = fe3lite_pairs(traffic, args.agree_after)
         if not args.no_bluesky:
-            bs_steps = bluesky_steps(n)
-            bs_rep = 3 if n <= 5000 else 1
-            methods = [("STATEBASED", "numpy"), ("CSTATEBASED", "numpy")]
-            if n > 5000:
-                methods = [("CSTATEBASED", "numpy")]    # STATEBASED holds ~20 N x N float64 matrices: 64 GB at 20 000
-            for cd, geo in methods:
-                for label, reso in (("cd", "OFF"), ("cd_mvp", "MVP")):
-                    pairs_at = ([0, args.agree_after] if n <= 5000 else [0]) if reso == "OFF" else [0]
-                    r = bluesky_run(args.bluesky_cmd, npz, cd=cd, geo=geo, reso=reso, steps=bs_steps, repeats=bs_rep,
-                                    pairs_at=pairs_at, timeout=args.bluesky_timeout)
-                    row["bluesky"][f"{cd}/{label}"] = {k: v for k, v in r.items() if k != "pairs"}
-                    if "error" in r:
-                        print(f"BlueSky {cd} {reso} N={n}: {r['error']}", file=sys.stderr)
-                        continue
-                    for k, theirs in r.get("pairs", {}).items():
-                        if k in ours:
-                            row["agreement"][f"{cd}/t={k}s"] = agreement(ours[k], theirs)
+            bs_steps, bs_rep = bluesky_steps(n)
+            # STATEBASED holds ~20 N x N float64 matrices (3.2 GB each at N = 20 000): not run there.
+            # CSTATEBASED flags pairs that are not in conflict (see the agreement), so MVP behind it would
+            # resolve phantom conflicts: it is timed with CD only.
+            runs = [("STATEBASED", "numpy", "cd", "OFF"), ("STATEBASED", "numpy", "cd_mvp", "MVP")] if n <= 5000 else []
+            runs.append(("CSTATEBASED", "numpy", "cd", "OFF"))
+            for cd, geo, label, reso in runs:
+                pairs_at = ([0, args.agree_after] if n <= 5000 else [0]) if reso == "OFF" else [0]
+                r = bluesky_run(args.bluesky_cmd, npz, cd=cd, geo=geo, reso=reso, steps=bs_steps, repeats=bs_rep,
+                                pairs_at=pairs_at, timeout=args.bluesky_timeout)
+                row["bluesky"][f"{cd}/{label}"] = {k: v for k, v in r.items() if k != "pairs"}
+                if "error" in r:
+                    print(f"BlueSky {cd} {reso} N={n}: {r['error']}", file=sys.stderr)
+                    continue
+                for k, theirs in r.get("pairs", {}).items():
+                    if k in ours:
+                        row["agreement"][f"{cd}/t={k}s"] = agreement(ours[k], theirs)
             if n <= 5000:     # the compiled-geo pitfall: STATEBASED after bs.init picked _cgeo
                 r = bluesky_run(args.bluesky_cmd, npz, cd="STATEBASED", geo="compiled", reso="OFF", steps=1,
                                 repeats=1, pairs_at=[0], timeout=args.bluesky_timeout)

@@ -3,6 +3,7 @@
     uv run python experiments/dense_traffic.py --n 10000 --density 2 --resolver mvp --minutes 20
     uv run python experiments/dense_traffic.py --n 2000 --resolver none --log runs/dense/traffic.mcap
     uv run python -m viewer runs/dense/traffic.mcap
+    uv run python experiments/dense_traffic.py --resolver policy --checkpoint runs/<name>/best.pt
 
 Prints one JSON line: the configuration, the metrics (``DenseSim.metrics``), the wall time
 and aircraft-steps per second. ``--out`` also writes it (atomically).
@@ -20,7 +21,8 @@ def _parser():
     p = argparse.ArgumentParser(description="fe3lite dense-airspace traffic")
     p.add_argument("--n", type=int, default=2000, help="aircraft slots")
     p.add_argument("--density", type=float, default=1.0, help="aircraft per km^2 (sets the sector size)")
-    p.add_argument("--resolver", choices=("none", "mvp"), default="mvp")
+    p.add_argument("--resolver", choices=("none", "mvp", "policy"), default="mvp")
+    p.add_argument("--checkpoint", default=None, help="trained Q-network (rl.policy checkpoint) for --resolver policy")
     p.add_argument("--lookahead", type=float, default=60.0, help="detection look-ahead, s")
     p.add_argument("--minutes", type=float, default=10.0, help="simulated time")
     p.add_argument("--seed", type=int, default=0)
@@ -40,6 +42,16 @@ def main(argv=None):
         raise SystemExit(f"dense_traffic: {e}") from None
     if not args.minutes > 0:
         raise SystemExit(f"dense_traffic: --minutes {args.minutes} is invalid: must be > 0")
+    policy = None
+    if args.resolver == "policy":
+        if not args.checkpoint:
+            raise SystemExit("dense_traffic: --resolver policy needs --checkpoint runs/<name>/best.pt")
+        from rl.policy import CheckpointError, load_qnet
+
+        try:
+            policy = load_qnet(args.checkpoint)       # obs (M, 10) -> Q-values (M, 91): the greedy action is taken
+        except (CheckpointError, OSError) as e:
+            raise SystemExit(f"dense_traffic: {e}") from None
     sim = dense.DenseSim(cfg, traffic)
     steps = int(round(args.minutes * 60 / cfg.dt_s))
     log = None
@@ -51,11 +63,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     try:
         if log is None:
-            sim.step(steps)
+            sim.step(steps, policy=policy)
         else:
             log.write()
             for _ in range(steps):
-                sim.step(1)
+                sim.step(1, policy=policy)
                 log.write()
     finally:
         if log is not None:
@@ -63,7 +75,8 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     record = {"config": to_dict(cfg), "traffic": to_dict(traffic), "backend": sim.runtime.backend,
               "machine": runtime.machine(), "versions": runtime.versions(), "steps": steps, "wall_s": wall,
-              "aircraft_steps_per_s": sim.n * steps / wall, "metrics": sim.metrics(), "log": args.log}
+              "aircraft_steps_per_s": sim.n * steps / wall, "metrics": sim.metrics(), "log": args.log,
+              "checkpoint": args.checkpoint}
     line = json.dumps(record)
     print(line)
     if args.out:

@@ -73,3 +73,20 @@ def test_pairwise_logs_are_not_taken_for_dense_ones_and_bad_files_are_refused(tm
     assert not vd.is_dense_log(junk)
     with pytest.raises(LogError, match="not a dense-airspace log"):
         vd.read_dense_log(junk)
+
+
+def test_dense_traffic_flies_a_checkpointed_policy(tmp_path):
+    from rl.policy import build_qnet, save_checkpoint
+
+    net = {"obs_dim": 10, "n_actions": 91, "hidden": [16, 16], "activation": "leaky_relu"}
+    ck = tmp_path / "q.pt"
+    save_checkpoint(ck, build_qnet(10, 91, (16, 16), "leaky_relu"), net)
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "dense_traffic.py"), "--n", "200",
+                          "--density", "4", "--resolver", "policy", "--checkpoint", str(ck), "--minutes", "1"],
+                         capture_output=True, text=True, timeout=600, env={**os.environ, "FE3LITE_ARCH": "cpu"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    m = json.loads(out.stdout.strip().splitlines()[-1])["metrics"]
+    assert m["resolving_aircraft_steps"] > 0 and m["steps"] == 60
+    bad = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "dense_traffic.py"), "--n", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "TrafficConfig.n_aircraft=0 is invalid" in bad.stderr
