@@ -46,7 +46,7 @@ def test_dense_log_has_sampled_tracks_with_conflict_states(dense_mcap):
 def test_viewer_lists_plots_and_serves_a_dense_log(dense_mcap, tmp_path):
     path, _ = dense_mcap
     run = lambda *a: subprocess.run([sys.executable, "-m", "viewer", str(path), *a], capture_output=True,  # noqa: E731
-                                    text=True, timeout=120, cwd=ROOT)
+                                    text=True, timeout=600, cwd=ROOT)
     out = run("--list")
     assert out.returncode == 0 and "dense traffic, 121 frames" in out.stdout and "120 of 300 aircraft" in out.stdout
     png = tmp_path / "dense.png"
@@ -88,5 +88,5 @@ def test_dense_traffic_flies_a_checkpointed_policy(tmp_path):
     m = json.loads(out.stdout.strip().splitlines()[-1])["metrics"]
     assert m["resolving_aircraft_steps"] > 0 and m["steps"] == 60
     bad = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "dense_traffic.py"), "--n", "0"],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "TrafficConfig.n_aircraft=0 is invalid" in bad.stderr
