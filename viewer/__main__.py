@@ -56,6 +56,10 @@ def main(argv=None) -> int:
     try:
         if args.png:
             _check_png(args.png)
+        from .dense import is_dense_log, main_dense
+
+        if is_dense_log(args.file):
+            return main_dense(args)
         if args.png or args.list:
             log = read_log(args.file)
             for w in log.warnings:

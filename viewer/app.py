@@ -23,21 +23,28 @@ from .log import LogError, read_log
 SPEEDS = ("1x", "2x", "5x", "10x", "20x", "50x")
 
 
+def open_server(host: str, port: int):
+    """A viser server on ``host:port``; a taken port is refused (viser would move on to the next
+    free one), and ``port=0`` picks any free port."""
+    import viser
+
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port != 0 and server.get_port() != port:
+        server.stop()
+        raise LogError(f"port {port} on {host} is in use; choose another --port, or --port 0 for any free one")
+    return server
+
+
 class Viewer:
     def __init__(self, log, *, host: str = "127.0.0.1", port: int = 8080, follow: bool = False,
                  initial_scenario: int | None = None):
-        import viser
-
         self.log = log
         self.follow = follow
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self.playing = False
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = open_server(host, port)
         self.host, self.port = host, self.server.get_port()
-        if port != 0 and self.port != port:     # viser moves on to the next free port: refuse instead
-            self.server.stop()
-            raise LogError(f"port {port} on {host} is in use; choose another --port, or --port 0 for any free one")
         self.server.scene.set_up_direction("+z")
         self._build_scene()
         self._build_gui(initial_scenario)
