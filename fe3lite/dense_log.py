@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from . import foxglove_schemas as fs
-from . import tracklog
+from . import runtime, tracklog
 from .config import to_dict
 from .dense import Traffic
 from .dense_layout import AF, AI
@@ -118,7 +118,7 @@ class DenseLogger:
             "format": FORMAT, "format_version": str(VERSION), "dense_config": json.dumps(to_dict(cfg)),
             "traffic": json.dumps(traffic_meta), "n_aircraft": str(sim.n), "sampled": str(len(self.slots)),
             "sector_m": json.dumps(list(sim.sector)), "protected_radius_m": str(cfg.protected_radius_m),
-            "versions": json.dumps(tracklog._versions()), "backend": sim.runtime.backend,
+            "versions": json.dumps(runtime.versions()), "backend": sim.runtime.backend,
             "created_unix_s": f"{time.time():.3f}", "user": json.dumps(metadata or {})})
         self._last_flush = time.monotonic()
         self._closed = False
