@@ -49,9 +49,9 @@ def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_
             raise ValueError(f"{name}: contains NaN or inf; every value must be finite")
     out = torch.empty(b, 5, dtype=torch.float32, device=dev)
     if b:
-        K.detect_kernel(own_pos, own_vel, intruder_pos, intruder_vel, vert["own_alt"], vert["intruder_alt"],
-                        vert["own_vs"], vert["intruder_vs"], out, float(radius_m), float(vertical_m),
-                        float(lookahead_s), float(broadcast_range_m))
+        runtime.launch(K.detect_kernel, own_pos, own_vel, intruder_pos, intruder_vel, vert["own_alt"],
+                       vert["intruder_alt"], vert["own_vs"], vert["intruder_vs"], out, float(radius_m),
+                       float(vertical_m), float(lookahead_s), float(broadcast_range_m), device=dev)
     res = {k: out[:, i] for i, k in enumerate(OUTPUTS[:4])}
     res["in_conflict"] = out[:, 4] > 0.5
     return res

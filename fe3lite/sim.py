@@ -68,6 +68,9 @@ class Simulator:
                              f"(tensors must live on {rt.device})")
         if self.device.type == "cuda" and self.device.index is None:
             self.device = rt.device
+        if self.device != rt.device:
+            raise ValueError(f"device={self.device} is invalid: Taichi runs its kernels on {rt.device} (the first "
+                             "visible GPU); choose the GPU with CUDA_VISIBLE_DEVICES")
         self.batch_size = batch_size
         self.params = torch.tensor(pack(self.config), dtype=torch.float32, device=self.device)
         self.state = torch.zeros(batch_size, len(STATE), dtype=torch.float32, device=self.device)
@@ -133,7 +136,7 @@ class Simulator:
         mask = self._mask(mask)
         if check:
             validate_table(src[mask].detach().cpu().double().numpy())
-        K.reset_kernel(self.params, self.state, self.flags, self.obs, mask, src)
+        runtime.launch(K.reset_kernel, self.params, self.state, self.flags, self.obs, mask, src, device=self.device)
         return self.obs
 
     def step(self, action: torch.Tensor, *, check: bool = True):
@@ -150,7 +153,7 @@ class Simulator:
                 i = int(bad.nonzero()[0, 0])
                 raise ValueError(f"action[{i}] = {int(action[i])} is out of range: must be an index in "
                                  f"0..{self.n_actions - 1} (heading offset index - {self.n_actions // 2} deg)")
-        K.step_kernel(self.params, self.state, self.flags, self.obs, action)
+        runtime.launch(K.step_kernel, self.params, self.state, self.flags, self.obs, action, device=self.device)
         return self.obs
 
     def flyout(self, mask=None, max_steps: int | None = None):
@@ -161,7 +164,8 @@ class Simulator:
             max_steps = self._full_flyout
         if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
             raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int >= 1")
-        K.flyout_kernel(self.params, self.state, self.flags, self.obs, self._mask(mask), max_steps)
+        runtime.launch(K.flyout_kernel, self.params, self.state, self.flags, self.obs, self._mask(mask), max_steps,
+                       device=self.device)
 
     # ------------------------------------------------------------------ helpers ---
     def snapshot(self) -> dict:

@@ -108,7 +108,11 @@ class Fe3liteEnv(EnvBase):
 
     def epoch_finished(self) -> bool:
         """All scenarios of the epoch handed out and no row still connected (one host sync)."""
-        return bool((self._next >= self._limit) & ~self.sim.connected.any())
+        return bool(self.epoch_done())
+
+    def epoch_done(self) -> torch.Tensor:
+        """``epoch_finished()`` as a bool tensor on the env's device (no host sync)."""
+        return (self._next >= self._limit) & ~self.sim.connected.any()
 
     def epoch_results(self) -> dict:
         """Per-scenario outcomes of the current epoch as NumPy arrays (names as fe3lite.rollout)."""

@@ -19,12 +19,19 @@ give the same loss, gradients and parameters on the same batch.
 
 import torch
 from torch import nn
-from torchrl.modules import QValueActor
+from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 
 def make_actor(qnet: nn.Module, action_spec):
     return QValueActor(qnet, in_keys=["observation"], spec=action_spec)
+
+
+def make_egreedy(action_spec, *, eps_init: float, eps_end: float, annealing_num_steps: int, device):
+    """TorchRL's epsilon-greedy module with its epsilon on ``device``: TorchRL refuses to explore
+    when the actions and epsilon live on different devices."""
+    return EGreedyModule(action_spec, eps_init=eps_init, eps_end=eps_end, annealing_num_steps=annealing_num_steps,
+                         device=device)
 
 
 class _LossStats:

@@ -23,7 +23,6 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.modules import EGreedyModule
 
 import fe3lite
 from fe3lite import metrics, rollout
@@ -33,7 +32,7 @@ from fe3lite.atomic import write_json, write_text
 
 from .config import TrainConfig
 from .env import Fe3liteEnv, outcome_arrays
-from .learner import FusedLearner, TorchRLLearner, make_actor
+from .learner import FusedLearner, TorchRLLearner, make_actor, make_egreedy
 from .policy import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, GreedyPolicy, atomic_torch_save, build_qnet, read_checkpoint
 
 REPLAY_KEYS = ("observation", "action", "scenario", ("next", "observation"), ("next", "reward"),
@@ -90,8 +89,8 @@ class Trainer:
         self.n_actions = sim.n_actions
         self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
         self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
-        self.egreedy = EGreedyModule(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
-                                     annealing_num_steps=cfg.eps_anneal_transitions)
+        self.egreedy = make_egreedy(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
+                                    annealing_num_steps=cfg.eps_anneal_transitions, device=self.device)
         self.collector = Collector(self.env, TensorDictSequential(self.actor, self.egreedy),
                                    frames_per_batch=cfg.envs, total_frames=-1, auto_register_policy_transforms=False)
         self.replay = ReplayBuffer(storage=LazyTensorStorage(cfg.replay_size, device=self.device),
@@ -132,10 +131,14 @@ class Trainer:
         for data in self.collector:
             t1 = time.perf_counter()
             data = data.reshape(-1)
-            # keep what the update reads (and the scenario index); drop the actor's Q-value outputs
-            batch = data.select(*REPLAY_KEYS)[data["next", "valid"]]
-            n = batch.numel()
+            valid = data["next", "valid"]
+            # the step's one host read: the number of real transitions and whether the epoch is over
+            n, finished = divmod(int(valid.sum() * 2 + env.epoch_done()), 2)
             if n:
+                # keep what the update reads (and the scenario index); drop the actor's Q-value outputs.
+                # Rows picked by index (n known): a boolean-mask index would sync once per key
+                rows = torch.nonzero_static(valid, size=n).squeeze(1)
+                batch = data.select(*REPLAY_KEYS)[rows]
                 self.replay.extend(batch)
                 self.transitions += n
                 self.egreedy.eps.fill_(epsilon_at(cfg, self.transitions))
@@ -147,7 +150,7 @@ class Trainer:
             t2 = time.perf_counter()
             t_env += t1 - t0
             t_learn += t2 - t1
-            if env.epoch_finished():
+            if finished:
                 break
             t0 = time.perf_counter()
         return steps, t_env, t_learn
@@ -267,7 +270,8 @@ class Trainer:
         atomic_torch_save(ck, self.out / "checkpoints" / "last.pt")
 
     def _load(self, path):
-        ck = read_checkpoint(path, map_location=self.device)
+        # read on the CPU: the RNG states must stay CPU ByteTensors; the rest is moved where it is used
+        ck = read_checkpoint(path, map_location="cpu")
         saved = TrainConfig.from_dict(ck["run_config"])
         if saved.to_dict() != {**self.cfg.to_dict(), "epochs": saved.epochs}:
             diff = sorted(k for k, v in self.cfg.to_dict().items() if ck["run_config"].get(k) != v and k != "epochs")
@@ -275,7 +279,7 @@ class Trainer:
         self.qnet.load_state_dict(ck["qnet"])
         self.learner.load_state_dict(ck["learner"])
         self.egreedy.load_state_dict(ck["egreedy"])
-        self.replay.load_state_dict(ck["replay"])
+        self.replay.load_state_dict(_to_device(ck["replay"], self.device))
         if isinstance(self.learner, FusedLearner):
             self.learner._views = None
         self.history = list(ck["history"])
@@ -285,8 +289,19 @@ class Trainer:
         p = ck["progress"]
         self.epoch, self.transitions, self.updates = p["epoch"], p["transitions"], p["updates"]
         torch.set_rng_state(ck["rng"]["torch"].cpu())
-        if ck["rng"]["cuda"]:
-            torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
+        if ck["rng"]["cuda"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in ck["rng"]["cuda"]])
+
+
+def _to_device(obj, device):
+    """obj (nested dicts, lists and tuples of tensors) with every tensor on device."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return type(obj)((k, _to_device(v, device)) for k, v in obj.items())
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_device(v, device) for v in obj)
+    return obj
 
 
 def first_scenario_tracks(val_set, cfg, policy, device) -> dict:

@@ -45,7 +45,7 @@ def _default_device() -> torch.device:
         return rt.device
     arch = os.environ.get("FE3LITE_ARCH", "auto")
     if arch == "cuda" or (arch == "auto" and torch.cuda.is_available()):
-        return torch.device("cuda", torch.cuda.current_device())
+        return torch.device("cuda", runtime.TAICHI_CUDA_INDEX)      # where a Python server runs
     return torch.device("cpu")
 
 
@@ -183,7 +183,6 @@ class RemoteSim:
     peer that dies is in practice noticed within 50 ms). reply_timeout_s: the longest a live
     simulator may take over one request (a long fly-out included) before it counts as hung.
     start_timeout_s: how long a spawned server may take to start (imports, Taichi init).
-    cuda_open: how to open a CUDA IPC block: "auto", "torch" or "raw" (driver API).
     spin_s: watch the pipe this long without sleeping before blocking in poll (default 0: block
     at once, as the memorandum's reads do; a few tens of microseconds can shave the wake-up of
     an idle core off short requests on a machine with a core to spare).
@@ -191,7 +190,7 @@ class RemoteSim:
 
     def __init__(self, batch_size: int, config: SimConfig | None = None, *, device=None, fifo_dir=None,
                  timeout_s: float = 5.0, reply_timeout_s: float = 600.0, start_timeout_s: float = 120.0,
-                 cuda_open: str = "auto", spin_s: float = 0.0, server_args=(), python: str | None = None):
+                 spin_s: float = 0.0, server_args=(), python: str | None = None):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
         self.config = config if config is not None else SimConfig()
@@ -207,7 +206,7 @@ class RemoteSim:
         if self.device.type not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device} is invalid: must be 'cpu' or a 'cuda' device")
         if self.device.type == "cuda" and self.device.index is None:
-            self.device = torch.device("cuda", torch.cuda.current_device())
+            self.device = torch.device("cuda", runtime.TAICHI_CUDA_INDEX)
         self.batch_size = batch_size
         self.n_actions = self.config.n_actions
         self.timeout_s = timeout_s
@@ -220,7 +219,7 @@ class RemoteSim:
         s = self._session = _Session(self.fifo_dir, owned, popen, timeout_s, reply_timeout_s, self.device)
         self._finalizer = weakref.finalize(self, s.close)
         try:
-            self._connect(start_timeout_s if owned else timeout_s, cuda_open)
+            self._connect(start_timeout_s if owned else timeout_s)
         except BaseException as e:
             if isinstance(e, (P.PeerDied, P.PeerTimeout)) and not s.closed:
                 raise s.fail(e) from None
@@ -277,7 +276,7 @@ class RemoteSim:
                                  f"{self.fifo_dir})")
             time.sleep(0.005)
 
-    def _connect(self, wait_s, cuda_open):
+    def _connect(self, wait_s):
         s = self._session
         info, pid = self._wait_info(wait_s)
         s.peer.pid = pid
@@ -317,7 +316,7 @@ class RemoteSim:
             s.block = M.open_cpu(fields, size)
             s.block.unlink()       # both sides have it mapped: the name is no longer needed
         elif memory == "cuda_ipc" and self.device.type == "cuda":
-            s.block = M.open_cuda(fields, size, self.device, cuda_open)
+            s.block = M.open_cuda(fields, size, self.device)
         else:
             self._refuse(f"memory: {memory!r} cannot be opened by a client on {self.device} "
                          "(allowed: posix_shm on cpu, cuda_ipc on cuda)")

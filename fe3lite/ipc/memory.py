@@ -2,13 +2,13 @@
 
 CPU: one POSIX shared-memory segment (``shm_open`` + ``mmap``), viewed by ``torch.frombuffer``
 on both sides, so ``sim.state`` in the agent and the tensor the server's Taichi kernels write
-are the same bytes. GPU: one device allocation made by the simulator with torch and exported
-as a CUDA IPC handle; the agent opens it either through torch's own IPC reconstruction
-(``UntypedStorage._new_shared_cuda``, when the simulator is this Python server) or with the
-driver's ``cuIpcOpenMemHandle`` on the raw ``cudaIpcMemHandle_t`` (any simulator, e.g. C++).
-No byte of state is ever copied between the processes.
+are the same bytes. GPU: one device allocation made by the simulator (``cuMemAlloc``) and
+exported as a ``cudaIpcMemHandle_t``; the agent opens it with the driver's
+``cuIpcOpenMemHandle`` (any simulator, e.g. C++, can export one the same way) and both sides
+view it as a torch tensor. No byte of state is ever copied between the processes.
 """
 
+import contextlib
 import ctypes
 import ctypes.util
 
@@ -69,80 +69,12 @@ def open_cpu(fields, size: int) -> Block:
 
 
 # ------------------------------------------------------------------------ CUDA -------
-def create_cuda(size: int, device: torch.device) -> tuple:
-    """(Block, WELCOME fields) for a new zero-filled device allocation exported for IPC."""
-    raw = torch.zeros(size, dtype=torch.uint8, device=device)
-    storage = raw.untyped_storage()
-    (dev, handle, storage_bytes, storage_offset, ref_handle, ref_offset, event_handle,
-     event_sync) = storage._share_cuda_()
-    fields = [
-        ("memory", "cuda_ipc"), ("cuda_device", int(dev)),
-        # what any CUDA program needs: cudaIpcOpenMemHandle(handle), then add the offset
-        ("cuda_ipc_handle", bytes(handle).hex()), ("cuda_offset", int(storage_offset)),
-        # torch's extras (ref counting and the producer's event), used by a torch agent
-        ("torch_storage_bytes", int(storage_bytes)),
-        ("torch_ref_counter", bytes(ref_handle).hex() if ref_handle else "-"),
-        ("torch_ref_counter_offset", int(ref_offset)),
-        ("torch_event_handle", bytes(event_handle).hex() if event_handle else "-"),
-        ("torch_event_sync_required", int(bool(event_sync))),
-    ]
-    return Block(raw, keepalive=(storage,)), fields
+CUDA_IPC_HANDLE_BYTES = 64      # sizeof(cudaIpcMemHandle_t) == sizeof(CUipcMemHandle)
+_LAZY_ENABLE_PEER_ACCESS = 1    # CU_IPC_MEM_LAZY_ENABLE_PEER_ACCESS
 
 
-def _hex(fields, key):
-    v = P.single(fields, key, "WELCOME")
-    if v == "-":
-        return None
-    try:
-        return bytes.fromhex(v)
-    except ValueError:
-        raise P.ProtocolError(f"WELCOME: field {key} is not hexadecimal") from None
-
-
-def open_cuda(fields, size: int, device: torch.device, how: str = "auto") -> Block:
-    """Open the simulator's device block. how: "torch" (needs the torch_* fields), "raw"
-    (driver API on cuda_ipc_handle + cuda_offset) or "auto" (torch when the fields are there)."""
-    if how not in ("auto", "torch", "raw"):
-        raise ValueError(f"cuda_open={how!r} is invalid: must be 'auto', 'torch' or 'raw'")
-    dev_index = P.single_int(fields, "cuda_device", "WELCOME")
-    if device.index is not None and device.index != dev_index:
-        raise P.HandshakeRefused(f"cuda_device: the simulator's block is on cuda:{dev_index}, "
-                                 f"this client runs on {device}")
-    device = torch.device("cuda", dev_index)
-    has_torch = any(k == "torch_ref_counter" for k, _ in fields)
-    if how == "torch" or (how == "auto" and has_torch):
-        return _open_cuda_torch(fields, size, device)
-    return _open_cuda_raw(fields, size, device)
-
-
-def _open_cuda_torch(fields, size, device):
-    torch.cuda._lazy_init()
-    storage = torch.UntypedStorage._new_shared_cuda(
-        device.index, _hex(fields, "cuda_ipc_handle"), P.single_int(fields, "torch_storage_bytes", "WELCOME"),
-        P.single_int(fields, "cuda_offset", "WELCOME"), _hex(fields, "torch_ref_counter"),
-        P.single_int(fields, "torch_ref_counter_offset", "WELCOME"), _hex(fields, "torch_event_handle"),
-        bool(P.single_int(fields, "torch_event_sync_required", "WELCOME")))
-    if storage.nbytes() < size:
-        raise P.ProtocolError(f"CUDA IPC block has {storage.nbytes()} bytes, WELCOME says total_bytes {size}")
-    raw = torch.empty(0, dtype=torch.uint8, device=device).set_(storage, 0, (size,), (1,))
-    return Block(raw, keepalive=(storage,))
-
-
-class _CudaArray:
-    """An IPC-opened device pointer dressed for ``torch.as_tensor`` (__cuda_array_interface__,
-    no copy). torch keeps this object alive as long as a view exists; the handle is closed
-    when the last view goes, so a view kept after ``close()`` never dangles."""
-
-    def __init__(self, cuda, base: int, offset: int, size: int):
-        self._cuda, self._base = cuda, base
-        self.__cuda_array_interface__ = {"shape": (size,), "typestr": "|u1", "data": (base + offset, False),
-                                         "version": 3, "strides": None, "stream": None}
-
-    def __del__(self):
-        try:
-            self._cuda.cuIpcCloseMemHandle(ctypes.c_uint64(self._base))
-        except Exception:
-            pass
+class _IpcHandle(ctypes.Structure):
+    _fields_ = [("reserved", ctypes.c_char * CUDA_IPC_HANDLE_BYTES)]
 
 
 def _libcuda():
@@ -150,25 +82,103 @@ def _libcuda():
     return ctypes.CDLL(name)
 
 
-def _open_cuda_raw(fields, size, device):
-    handle = _hex(fields, "cuda_ipc_handle")
-    if handle is None or len(handle) != 64:
-        raise P.ProtocolError("WELCOME: cuda_ipc_handle must be the 64 bytes of a cudaIpcMemHandle_t, in hex")
-    offset = P.single_int(fields, "cuda_offset", "WELCOME")
+def _check(rc: int, call: str, error=RuntimeError):
+    if rc != 0:
+        raise error(f"{call} failed with CUresult {rc}")
+
+
+@contextlib.contextmanager
+def _device_scope(device: torch.device):
+    """torch's primary context of ``device``, current on this thread: the driver calls run in it
+    (Taichi's CUDA backend uses the same primary context)."""
     with torch.cuda.device(device):
-        torch.zeros(1, device=device)           # make torch's primary context current on this thread
-        cuda = _libcuda()
-        open_fn = getattr(cuda, "cuIpcOpenMemHandle_v2", None) or cuda.cuIpcOpenMemHandle
+        torch.zeros(1, device=device)       # torch's first use of the device creates the context
+        yield
 
-        class IpcHandle(ctypes.Structure):
-            _fields_ = [("reserved", ctypes.c_char * 64)]
 
-        ptr = ctypes.c_uint64(0)
-        rc = open_fn(ctypes.byref(ptr), IpcHandle(handle), ctypes.c_uint(1))  # LAZY_ENABLE_PEER_ACCESS
-        if rc != 0:
-            raise P.ProtocolError(f"cuIpcOpenMemHandle failed with CUresult {rc}")
-        raw = torch.as_tensor(_CudaArray(cuda, ptr.value, offset, size), device=device)
-    return Block(raw)
+def _view(pointer, device) -> torch.Tensor:
+    """A uint8 torch tensor over the memory of a ``_DevicePointer`` (no copy)."""
+    return torch.as_tensor(pointer, device=device)
+
+
+def _synchronize(device):
+    torch.cuda.synchronize(device)
+
+
+class _DevicePointer:
+    """Device memory dressed for ``torch.as_tensor`` (``__cuda_array_interface__``, no copy).
+    torch keeps this object alive as long as a tensor view of it exists; ``release`` (close
+    the IPC mapping or free the allocation) runs after a device sync when the last view goes,
+    so that no kernel still queued on the memory outlives it and no view dangles."""
+
+    def __init__(self, cuda, base: int, offset: int, size: int, device, release: str):
+        self._cuda, self._base, self._device, self._release = cuda, base, device, release
+        self.__cuda_array_interface__ = {"shape": (size,), "typestr": "|u1", "data": (base + offset, False),
+                                         "version": 3, "strides": None, "stream": None}
+
+    def __del__(self):
+        try:
+            with _device_scope(self._device):
+                _synchronize(self._device)      # nothing queued on the memory may outlive it
+                getattr(self._cuda, self._release)(ctypes.c_uint64(self._base))
+        except Exception:       # interpreter shutdown: the process and its context are going away
+            pass
+
+
+def create_cuda(size: int, device: torch.device) -> tuple:
+    """(Block, WELCOME fields) for a new zero-filled device allocation exported for IPC.
+
+    The block is allocated with the driver's ``cuMemAlloc`` rather than torch's caching
+    allocator, so that its handle is a plain ``cudaIpcMemHandle_t`` for the whole allocation
+    (offset 0) whatever ``PYTORCH_CUDA_ALLOC_CONF`` says, and so that its lifetime is the
+    session's: it is freed when the server drops the session's views, with no reference count
+    for the agent to release."""
+    cuda = _libcuda()
+    ptr = ctypes.c_uint64(0)
+    handle = _IpcHandle()
+    with _device_scope(device):
+        _check(cuda.cuMemAlloc_v2(ctypes.byref(ptr), ctypes.c_size_t(size)), "cuMemAlloc")
+        mem = _DevicePointer(cuda, ptr.value, 0, size, device, "cuMemFree_v2")
+        _check(cuda.cuIpcGetMemHandle(ctypes.byref(handle), ctypes.c_uint64(ptr.value)), "cuIpcGetMemHandle")
+        raw = _view(mem, device)
+        raw.zero_()
+    fields = [("memory", "cuda_ipc"), ("cuda_device", int(device.index or 0)),
+              # all 64 bytes (a c_char array field would stop at the first zero byte)
+              ("cuda_ipc_handle", ctypes.string_at(ctypes.addressof(handle), CUDA_IPC_HANDLE_BYTES).hex()),
+              ("cuda_offset", 0)]
+    return Block(raw), fields
+
+
+def _hex(fields, key):
+    v = P.single(fields, key, "WELCOME")
+    try:
+        return bytes.fromhex(v)
+    except ValueError:
+        raise P.ProtocolError(f"WELCOME: field {key} is not hexadecimal") from None
+
+
+def open_cuda(fields, size: int, device: torch.device) -> Block:
+    """Open the simulator's device block with the driver's ``cuIpcOpenMemHandle`` on
+    ``cuda_ipc_handle``, at ``cuda_offset`` (any simulator: this Python server, C, C++)."""
+    dev_index = P.single_int(fields, "cuda_device", "WELCOME")
+    if device.index is not None and device.index != dev_index:
+        raise P.HandshakeRefused(f"cuda_device: the simulator's block is on cuda:{dev_index}, "
+                                 f"this client runs on {device}")
+    device = torch.device("cuda", dev_index)
+    handle = _hex(fields, "cuda_ipc_handle")
+    if len(handle) != CUDA_IPC_HANDLE_BYTES:
+        raise P.ProtocolError(f"WELCOME: cuda_ipc_handle has {len(handle)} bytes; it must be the "
+                              f"{CUDA_IPC_HANDLE_BYTES} bytes of a cudaIpcMemHandle_t, in hex")
+    offset = P.single_int(fields, "cuda_offset", "WELCOME", low=0)
+    cuda = _libcuda()
+    open_fn = getattr(cuda, "cuIpcOpenMemHandle_v2", None) or cuda.cuIpcOpenMemHandle
+    ptr = ctypes.c_uint64(0)
+    with _device_scope(device):
+        # from_buffer_copy copies all 64 bytes; _IpcHandle(handle) would stop at the first zero byte
+        rc = open_fn(ctypes.byref(ptr), _IpcHandle.from_buffer_copy(handle), ctypes.c_uint(_LAZY_ENABLE_PEER_ACCESS))
+        _check(rc, "cuIpcOpenMemHandle", P.ProtocolError)
+        mapping = _DevicePointer(cuda, ptr.value, offset, size, device, "cuIpcCloseMemHandle")
+        return Block(_view(mapping, device))
 
 
 def sync(device: torch.device):

@@ -271,7 +271,9 @@ class Server:
         v["params"].copy_(sim.params)
         # the simulator's kernels now run in place on the shared block
         sim.params, sim.state, sim.flags, sim.obs = v["params"], v["state"], v["flags"], v["obs"]
-        self.views, self.mask = v, v["mask"].view(torch.bool)
+        # the peer's mask bytes are read as "nonzero = take part" into a real bool tensor: a byte
+        # other than 0/1 viewed as bool (or as Taichi's u1) is undefined behaviour
+        self.views, self.mask = v, torch.zeros(batch_size, dtype=torch.bool, device=self.device)
         self.sim = sim
         M.sync(self.device)
         self._info["client_pid"] = self.chan.peer.pid
@@ -280,6 +282,10 @@ class Server:
                  ("n_actions", sim.n_actions), ("total_bytes", size)] + mem_fields)
 
     # ------------------------------------------------------------------ session ---
+    def _read_mask(self) -> torch.Tensor:
+        """The mask buffer as bool: any nonzero byte counts as 1 (one elementwise op, no host sync)."""
+        return torch.ne(self.views["mask"], 0, out=self.mask)
+
     def _serve(self):
         T = P.MsgType
         first = True
@@ -299,9 +305,9 @@ class Server:
                 if msg.type == T.STEP:
                     self.sim.step(self.views["action"], check=bool(msg.arg & P.FLAG_VALIDATE))
                 elif msg.type == T.RESET:
-                    self.sim.reset(self.views["scenarios"], self.mask, check=bool(msg.arg & P.FLAG_VALIDATE))
+                    self.sim.reset(self.views["scenarios"], self._read_mask(), check=bool(msg.arg & P.FLAG_VALIDATE))
                 elif msg.type == T.FLYOUT:
-                    self.sim.flyout(self.mask, max_steps=msg.arg or None)
+                    self.sim.flyout(self._read_mask(), max_steps=msg.arg or None)
                 elif msg.type in (T.PING, T.SHUTDOWN):
                     pass
                 else:
