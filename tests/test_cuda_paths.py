@@ -22,7 +22,6 @@ from fe3lite.ipc import memory as M
 from fe3lite.ipc import protocol as P
 from fe3lite.layout import F, Phase
 from rl.config import preset
-from rl.learner import make_egreedy
 from rl.train import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +38,8 @@ def test_egreedy_explores_actions_on_the_training_device():
     """GPU training used to stop at the first collected step: the epsilon-greedy module kept its
     epsilon on the CPU and TorchRL refuses actions on another device. The meta device stands in
     for the GPU."""
+    from rl.learner import make_egreedy
+
     meta = torch.device("meta")
     egreedy = make_egreedy(Categorical(91, device=meta, dtype=torch.int64), eps_init=1.0, eps_end=0.1,
                            annealing_num_steps=100, device=meta)
@@ -95,7 +96,7 @@ def test_taichi_never_runs_on_the_cpu_under_a_cuda_label():
                "import fe3lite\n"
                "try:\n"
                "    rt = fe3lite.runtime.init('cuda')\n"
-               "    print('RUNTIME', rt.backend, rt.taichi_arch)\n"
+               "    print('RUNTIME', rt.backend, getattr(rt, 'taichi_arch', '?'))\n"
                "except RuntimeError as e:\n"
                "    print('ERROR', e)\n", FE3LITE_ARCH="cuda")
     out = r.stdout.strip().splitlines()
@@ -112,7 +113,7 @@ def test_cpu_runtime_reports_the_arch_taichi_chose():
 def test_simulator_refuses_a_gpu_taichi_does_not_run_on(monkeypatch):
     """Taichi always runs on the first visible GPU, but the simulator compared only the device
     type: Simulator(device="cuda:1") put its tensors on GPU 1 for kernels running on GPU 0."""
-    rt = runtime.Runtime(backend="cuda", device=CUDA0, taichi_version="1.7.4", cpu_threads=1, taichi_arch="cuda")
+    rt = runtime.Runtime(backend="cuda", device=CUDA0, taichi_version="1.7.4", cpu_threads=1)
     monkeypatch.setattr(runtime, "_runtime", rt)
     with pytest.raises(ValueError, match=r"device=cuda:1 is invalid: Taichi runs its kernels on cuda:0"):
         fe3lite.Simulator(4, device="cuda:1")
@@ -230,6 +231,8 @@ def test_welcome_carries_the_64_bytes_of_a_cuda_ipc_handle(driver):
 def test_raw_open_passes_every_byte_of_the_handle(driver):
     """ctypes fills a c_char*64 field only up to the first zero byte: with a zero at byte 8 the
     driver got 8 bytes of the handle and 56 zeros. Real handles contain zeros."""
+    truncated = M._IpcHandle(HANDLE)         # the way the handle used to be built
+    assert ctypes.string_at(ctypes.addressof(truncated), 64) == HANDLE[:8] + bytes(56)
     M.open_cuda(_welcome([("cuda_device", 0), ("cuda_ipc_handle", HANDLE.hex()), ("cuda_offset", 256)]), 4096, CUDA0)
     assert driver.opened == [HANDLE]
 
