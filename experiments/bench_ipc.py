@@ -239,6 +239,7 @@ def run_all(args, sizes, backend, fifo_dir):
                      "remote_all": [round(x) for x in rates["remote"]]})
     r4096 = next((r["ratio"] for r in rows if r["batch"] == 4096), None)
     return {"bench": "ipc", "machine": fe3lite.runtime.machine(), "backend": backend,
+            "taichi_arch": fe3lite.runtime.current().taichi_arch,
             "versions": fe3lite.runtime.versions(), "protocol_version": fe3lite.ipc.VERSION,
             "settings": {"repeats": args.repeats, "steps": args.steps, "stagger": args.stagger,
                          "pings": args.pings, "seed": args.seed, "torch_threads": torch.get_num_threads(),

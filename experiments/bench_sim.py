@@ -156,6 +156,7 @@ def main():
               f"are free, the wall rate approaches {rt.cpu_threads} threads x 1e9 / (CPU ns/decision).")
     record = {
         "bench": "sim_decision_steps", "machine": fe3lite.runtime.machine(), "backend": rt.backend,
+        "taichi_arch": rt.taichi_arch,
         "cpu_threads": rt.cpu_threads, "versions": fe3lite.runtime.versions(),
         "settings": {"repeats": args.repeats, "steps": args.steps, "decision_dt_s": cfg.decision_dt_s,
                      "n_substeps": cfg.n_substeps, "seed": args.seed},

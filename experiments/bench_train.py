@@ -96,7 +96,7 @@ def main(argv=None):
     print(f"{'speed-up fused / TorchRL':<34}{med['torchrl'] / med['fused']:>14.2f}")
     print(f"{'collector frames/s, B=' + str(args.envs):<34}{fps_med:>14.0f}")
     print(json.dumps({
-        "bench": "train", "machine": fe3lite.runtime.machine(), "backend": rt.backend,
+        "bench": "train", "machine": fe3lite.runtime.machine(), "backend": rt.backend, "taichi_arch": rt.taichi_arch,
         "versions": fe3lite.runtime.versions(), "torch_threads": args.threads,
         "update_ms": {k: v * 1e3 for k, v in med.items()}, "updates_per_s": {k: 1 / v for k, v in med.items()},
         "speedup_fused_vs_torchrl": med["torchrl"] / med["fused"],

@@ -1,7 +1,7 @@
-"""Process-separated mode on the GPU: the shared block is device memory opened through CUDA IPC
-(torch's own reconstruction, and the driver API on the raw cudaIpcMemHandle_t). Needs CUDA;
-skipped without it. Runs in a child interpreter because this test process is pinned to the
-Taichi CPU backend (conftest)."""
+"""Process-separated mode on the GPU: the shared block is device memory the server allocates
+with cuMemAlloc and the agent opens with cuIpcOpenMemHandle on its cudaIpcMemHandle_t. Needs
+CUDA; skipped without it. Runs in a child interpreter because this test process is pinned to
+the Taichi CPU backend (conftest)."""
 
 import os
 import subprocess
@@ -17,7 +17,7 @@ from fe3lite.ipc import PeerDied, RemoteSim
 from fe3lite.ipc import protocol as P
 
 fe3lite.runtime.init("cuda")
-how, b = sys.argv[1], 256
+b = 256
 scen = fe3lite.generate("paper", 2 * b, seed=21, params={"side": "both"})
 
 def policy(sim):
@@ -31,7 +31,7 @@ def record(log):
 local_log, remote_log = [], []
 local = fe3lite.Simulator(b)
 out_local = rollout.run(local, scen, policy, on_event=record(local_log))
-sim = RemoteSim(b, device="cuda", cuda_open=how)
+sim = RemoteSim(b, device="cuda")
 assert sim.state.is_cuda and sim.state.device == local.state.device
 raw = sim._session.block.raw
 assert raw.data_ptr() <= sim.state.data_ptr() < raw.data_ptr() + raw.numel()
@@ -57,13 +57,47 @@ try:
 except PeerDied:
     assert time.monotonic() - t0 < 5.0
 assert not os.path.exists(sim.fifo_dir)
-print("ok", how)
+print("ok")
 """
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("how", ["torch", "raw"])
-def test_cuda_ipc_path_matches_in_process_cuda(how):
+def test_cuda_ipc_path_matches_in_process_cuda():
     env = dict(os.environ, FE3LITE_ARCH="cuda")
-    r = subprocess.run([sys.executable, "-c", SCRIPT, how], env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0 and f"ok {how}" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+
+
+LEAK_SCRIPT = r"""
+import subprocess, sys, tempfile, time
+import torch, fe3lite
+from fe3lite.ipc import RemoteSim
+
+d = tempfile.mkdtemp()
+server = subprocess.Popen([sys.executable, "-m", "fe3lite.serve", "--fifo-dir", d, "--sessions", "0", "--arch", "cuda"])
+b = 65536                    # a block of about 25 MB
+free = []
+try:
+    for k in range(6):
+        # timeout_s: the first connection waits for the server to start
+        with RemoteSim(b, device="cuda", fifo_dir=d, timeout_s=120) as sim:
+            sim.ping()
+        time.sleep(0.5)          # the server ends the session after the client's SHUTDOWN
+        free.append(torch.cuda.mem_get_info()[0])
+finally:
+    server.terminate()
+    server.wait(30)
+block = fe3lite.ipc.protocol.total_bytes(fe3lite.ipc.protocol.buffer_table(b))
+# after the first session, the device's free memory does not shrink by a block per session
+assert free[1] - free[-1] < 2 * block, (free, block)
+print("ok")
+"""
+
+
+@pytest.mark.gpu
+def test_cuda_ipc_sessions_do_not_leak_a_block_each():
+    """A server serving session after session frees each session's block: the agent has no
+    reference count to release (torch's IPC handles needed one, which raw clients never did)."""
+    env = dict(os.environ, FE3LITE_ARCH="cuda")
+    r = subprocess.run([sys.executable, "-c", LEAK_SCRIPT], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
