@@ -11,6 +11,7 @@ Outputs in ``runs/<name>/``: ``config.json`` (the resolved config), ``metrics.cs
 (weights only) and ``final.json`` (the last validation metrics).
 """
 
+import copy
 import csv
 import io
 import json
@@ -298,7 +299,10 @@ def _to_device(obj, device):
     if isinstance(obj, torch.Tensor):
         return obj.to(device)
     if isinstance(obj, dict):
-        return type(obj)((k, _to_device(v, device)) for k, v in obj.items())
+        out = copy.copy(obj)            # keeps a state dict's _metadata (TensorDict's batch size)
+        for k, v in obj.items():
+            out[k] = _to_device(v, device)
+        return out
     if isinstance(obj, (list, tuple)):
         return type(obj)(_to_device(v, device) for v in obj)
     return obj
