@@ -286,6 +286,8 @@ def test_a_collected_training_step_reads_the_device_once(tmp_path):
     assert steps > 10
     assert sum(ours.values()) == steps, ours
     assert all(site.startswith("rl/train.py") for _, site in ours), ours
+    # a boolean-mask index of the collected TensorDict made one sync per key, inside TensorDict
+    assert not any("tensordict/" in site for _, site in c.by_site), c.by_site
 
 
 def test_gpu_check_without_a_gpu_says_so_and_exits_0():
