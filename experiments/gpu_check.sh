@@ -145,8 +145,11 @@ if sim:
     record["sim_decisions_per_s"] = {str(r["batch"]): r["decisions_per_s_median"] for r in sim["results"]}
     record["sim_step_only_decisions_per_s"] = {str(r["batch"]): r["step_only_decisions_per_s_median"]
                                                for r in sim["results"]}
+# step + masked reset, and (in brackets) the step kernel alone: a wide gap means rows with long
+# approach flights in the reset kernel hold the others up
 rows.append(("bench_sim --arch cuda", on_gpu(sim), "; ".join(
-    f"B={int(b):,}: {v / 1e6:,.0f} M/s" for b, v in record.get("sim_decisions_per_s", {}).items()) or "no record"))
+    f"B={int(b):,}: {v / 1e6:,.0f} M/s ({record['sim_step_only_decisions_per_s'][b] / 1e6:,.0f})"
+    for b, v in record.get("sim_decisions_per_s", {}).items()) or "no record"))
 if ipc:
     record["ipc"] = {"latency_us": ipc.get("latency_us"),
                      "remote_vs_inprocess": {str(r["batch"]): r.get("ratio") for r in ipc.get("throughput", [])}}
@@ -154,7 +157,8 @@ rows.append(("bench_ipc --arch cuda", on_gpu(ipc), "; ".join(
     f"B={int(b):,}: remote/in-process {v:.2f}" for b, v in record.get("ipc", {}).get("remote_vs_inprocess", {}).items()
     if v is not None) or "no record"))
 if train:
-    record["train"] = {"update_ms": train.get("update_ms"), "collector_frames_per_s": train.get("collector_frames_per_s")}
+    record["train"] = {"update_ms": train.get("update_ms"),
+                       "collector_frames_per_s": train.get("collector_frames_per_s")}
 rows.append(("bench_train --device cuda", on_gpu(train), (
     f"fused update {train['update_ms']['fused']:.3f} ms, TorchRL {train['update_ms']['torchrl']:.3f} ms, "
     f"collector {train['collector_frames_per_s'] / 1e6:.2f} M frames/s") if train else "no record"))

@@ -312,10 +312,8 @@ class Server:
                     pass
                 else:
                     error = f"ProtocolError: unexpected {msg.name} during the session"
-                if self.device.type == "cuda":
-                    import taichi as ti
-
-                    ti.sync()           # Taichi's launches are asynchronous on the GPU
+                # one device sync: Taichi launches into the GPU's primary context, which torch
+                # uses too, so torch's sync also waits for Taichi's (asynchronous) kernels
                 M.sync(self.device)
             except Exception as e:      # reported to the agent; the session goes on
                 error = f"{type(e).__name__}: {e}"
