@@ -35,9 +35,9 @@ def _child(code: str, **env) -> subprocess.CompletedProcess:
 
 # ------------------------------------------------------------------ training ---------
 def test_egreedy_explores_actions_on_the_training_device():
-    """GPU training used to stop at the first collected step: the epsilon-greedy module kept its
-    epsilon on the CPU and TorchRL refuses actions on another device. The meta device stands in
-    for the GPU."""
+    """Guards GPU training at its first collected step: TorchRL's epsilon-greedy module refuses
+    actions on another device than its epsilon, so the epsilon must live on the training device
+    (an epsilon left on the CPU stops every GPU run). The meta device stands in for the GPU."""
     from rl.learner import make_egreedy
 
     meta = torch.device("meta")
@@ -54,10 +54,11 @@ def test_trainer_builds_exploration_on_its_device(tmp_path):
 
 
 def test_resume_gives_torch_the_cuda_rng_states_as_cpu_byte_tensors(tmp_path, monkeypatch):
-    """--resume of a CUDA run used to crash: the checkpoint was read with map_location=<the GPU>,
-    so the saved CUDA RNG states came back as GPU tensors, and torch.cuda.set_rng_state_all takes
-    CPU ByteTensors only. Here the trainer's device is meta, standing in for the GPU, and
-    set_rng_state_all is replaced by a check of what torch requires."""
+    """Guards --resume of a CUDA run: torch.cuda.set_rng_state_all takes CPU ByteTensors only, so
+    the saved CUDA RNG states must not be loaded onto the GPU with the rest of the checkpoint
+    (map_location=<the GPU> makes them GPU tensors and the resume crashes). The trainer's device
+    is meta, standing in for the GPU; set_rng_state_all is replaced by a check of what torch
+    requires."""
     run = Trainer(preset("tiny", epochs=1), tmp_path / "run", progress=False)
     run.run()
     last = tmp_path / "run" / "checkpoints" / "last.pt"
@@ -86,10 +87,10 @@ def test_resume_gives_torch_the_cuda_rng_states_as_cpu_byte_tensors(tmp_path, mo
 
 # ------------------------------------------------------------------ runtime ----------
 def test_taichi_never_runs_on_the_cpu_under_a_cuda_label():
-    """ti.init(arch=ti.cuda) falls back to the CPU by default when it cannot load the driver, and
-    the runtime still said "cuda": every launch would then copy each CUDA tensor to the host and
-    back, and benchmark records would be mislabelled. Here torch is told a GPU exists and Taichi
-    finds none: init must stop with a clear error."""
+    """Guards against Taichi running on the CPU under a "cuda" label: ti.init(arch=ti.cuda) falls
+    back to the CPU by default when it cannot load the driver; every launch would then copy each
+    CUDA tensor to the host and back, and benchmark records would be mislabelled. Here torch is
+    told a GPU exists and Taichi finds none: init must stop with a clear error."""
     r = _child("import torch\n"
                "torch.cuda.is_available = lambda: True\n"
                "torch.cuda.current_device = lambda: 0\n"
@@ -111,8 +112,9 @@ def test_cpu_runtime_reports_the_arch_taichi_chose():
 
 
 def test_simulator_refuses_a_gpu_taichi_does_not_run_on(monkeypatch):
-    """Taichi always runs on the first visible GPU, but the simulator compared only the device
-    type: Simulator(device="cuda:1") put its tensors on GPU 1 for kernels running on GPU 0."""
+    """Guards multi-GPU machines: Taichi always runs on the first visible GPU, so a simulator
+    whose tensors sit on another GPU (Simulator(device="cuda:1")) must be refused, not built
+    with kernels on GPU 0 reading memory on GPU 1."""
     rt = runtime.Runtime(backend="cuda", device=CUDA0, taichi_version="1.7.4", cpu_threads=1)
     monkeypatch.setattr(runtime, "_runtime", rt)
     with pytest.raises(ValueError, match=r"device=cuda:1 is invalid: Taichi runs its kernels on cuda:0"):
@@ -120,8 +122,9 @@ def test_simulator_refuses_a_gpu_taichi_does_not_run_on(monkeypatch):
 
 
 def test_runtime_refuses_a_torch_gpu_taichi_would_not_use(monkeypatch):
-    """The runtime recorded torch's current device (cuda:1 after torch.cuda.set_device(1)) while
-    Taichi ran on cuda:0. It must refuse before starting Taichi, naming CUDA_VISIBLE_DEVICES."""
+    """Guards multi-GPU machines: with torch's current device cuda:1 (torch.cuda.set_device(1))
+    and Taichi on cuda:0, the runtime must refuse before starting Taichi, naming
+    CUDA_VISIBLE_DEVICES, rather than record cuda:1 as the simulator's device."""
     import taichi
 
     def no_init(*a, **k):
@@ -144,8 +147,8 @@ class _Stream:
 
 
 def test_launch_orders_a_torch_side_stream_with_taichi(monkeypatch):
-    """Taichi launches on the legacy default stream; work queued on a torch side stream is not
-    ordered with it unless the launch waits for that stream and the stream then waits for it."""
+    """Guards the order of torch side-stream work and Taichi launches: Taichi launches on the legacy
+    default stream, so the launch must wait for the side stream and the stream then for it."""
     log = []
     default, side = _Stream("default", log), _Stream("side", log)
     monkeypatch.setattr(torch.cuda, "default_stream", lambda d=None: default)
@@ -209,11 +212,11 @@ def _welcome(fields):
 
 
 def test_welcome_carries_the_64_bytes_of_a_cuda_ipc_handle(driver):
-    """torch's _share_cuda_() handle is 66 bytes (a version byte, b'c', then the 64-byte
-    cudaIpcMemHandle_t), and with expandable_segments it is no IPC handle at all; the raw open
-    accepts 64 bytes only, so the GPU IPC test failed, and a C peer following docs/protocol.md
-    would have read the wrong bytes. The block now comes from cuMemAlloc and WELCOME carries
-    exactly the handle cuIpcGetMemHandle wrote, which the agent hands to cuIpcOpenMemHandle."""
+    """Guards the CUDA IPC handle format (docs/protocol.md §4.2, §5): WELCOME carries exactly the
+    64 bytes cuIpcGetMemHandle wrote for the cuMemAlloc'd block, and the agent hands those to
+    cuIpcOpenMemHandle. torch's _share_cuda_() handle is 66 bytes (a version byte, b'c', then
+    the 64-byte cudaIpcMemHandle_t; with expandable_segments no IPC handle at all): published,
+    it makes the agent's open fail and a C peer read the wrong bytes, so it is refused."""
     block, fields = M.create_cuda(8192, CUDA0)
     f = dict(fields)
     assert f["memory"] == "cuda_ipc" and f["cuda_offset"] == 0 and f["cuda_device"] == 0
@@ -229,8 +232,9 @@ def test_welcome_carries_the_64_bytes_of_a_cuda_ipc_handle(driver):
 
 
 def test_raw_open_passes_every_byte_of_the_handle(driver):
-    """ctypes fills a c_char*64 field only up to the first zero byte: with a zero at byte 8 the
-    driver got 8 bytes of the handle and 56 zeros. Real handles contain zeros."""
+    """Guards the handle bytes the driver gets: ctypes fills a c_char*64 field only up to the
+    first zero byte (with a zero at byte 8 the driver would get 8 bytes of the handle and 56
+    zeros), and real handles contain zeros."""
     truncated = M._IpcHandle(HANDLE)         # the way the handle used to be built
     assert ctypes.string_at(ctypes.addressof(truncated), 64) == HANDLE[:8] + bytes(56)
     M.open_cuda(_welcome([("cuda_device", 0), ("cuda_ipc_handle", HANDLE.hex()), ("cuda_offset", 256)]), 4096, CUDA0)
@@ -238,7 +242,8 @@ def test_raw_open_passes_every_byte_of_the_handle(driver):
 
 
 def test_device_memory_is_released_after_a_device_sync(driver):
-    """The raw mapping was closed without a sync, while kernels queued on it might still run."""
+    """Guards the release of IPC device memory: the mapping is closed only after a device sync,
+    so no kernel still queued on it runs on released memory."""
     p = M._DevicePointer(driver, 0x7E0000000000, 256, 4096, CUDA0, "cuIpcCloseMemHandle")
     assert p.__cuda_array_interface__["data"] == (0x7E0000000000 + 256, False)
     del p
@@ -246,8 +251,8 @@ def test_device_memory_is_released_after_a_device_sync(driver):
 
 
 def test_server_reads_any_nonzero_mask_byte_as_true():
-    """The server viewed the peer's uint8 mask bytes as bool: a peer writing 2 or 255 got
-    undefined behaviour (Taichi's u1 reads 2 as false). Any nonzero byte now means 1."""
+    """Guards the mask a foreign peer writes: the server must read any nonzero byte as 1; viewing
+    bytes such as 2 or 255 as bool (or as Taichi's u1) is undefined behaviour."""
     from fe3lite.ipc import RemoteSim
 
     b = 6
