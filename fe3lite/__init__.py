@@ -17,3 +17,7 @@ __all__ = [
     "runtime", "units",
 ]
 __version__ = "0.1.0"
+
+from . import gym_ids as _gym_ids  # noqa: E402
+
+_gym_ids.register()

@@ -46,10 +46,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from fe3lite import OBS, OBS_DIM, SCENARIO, PaperParams, Phase, ScenarioSet, SimConfig, Simulator, generate
+from fe3lite.gym_ids import ENV_ID  # registered with Gymnasium on ``import fe3lite``
 from fe3lite.layout import FLAGS, STATE
 from fe3lite.scenarios import GENERATORS
 
-ENV_ID = "fe3lite/PairwiseConflict-v0"
 OBS_NAMES = OBS.names
 _OBS_LOW = np.array([c.low for c in OBS.columns], dtype=np.float64)
 _OBS_HIGH = np.array([c.high for c in OBS.columns], dtype=np.float64)
@@ -89,12 +89,12 @@ def obs_to_si(obs) -> np.ndarray:
 
 
 def register():
-    """Register ``ENV_ID`` with Gymnasium (idempotent), so that ``gymnasium.make(ENV_ID, ...)``
-    builds ``Fe3liteGymEnv`` and ``gymnasium.make_vec(ENV_ID, num_envs=N,
-    vectorization_mode="vector_entry_point", ...)`` builds ``Fe3liteVectorEnv``."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(ENV_ID, entry_point=f"{__name__}:Fe3liteGymEnv",
-                           vector_entry_point=f"{__name__}:Fe3liteVectorEnv", nondeterministic=False)
+    """Register ``ENV_ID`` with Gymnasium (idempotent; ``import fe3lite`` already does it), so
+    that ``gymnasium.make(ENV_ID, ...)`` builds ``Fe3liteGymEnv`` and ``gymnasium.make_vec(ENV_ID,
+    num_envs=N, vectorization_mode="vector_entry_point", ...)`` builds ``Fe3liteVectorEnv``."""
+    from fe3lite import gym_ids
+
+    gym_ids.register()
     return ENV_ID
 
 
@@ -295,16 +295,21 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
     skipped_no_conflict. step info: scenario_index and the keys of ``STEP_INFO``.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, scenarios: ScenarioSet | None = None, *, config: SimConfig | None = None,
                  params: dict | PaperParams | None = None, generator: str = "paper",
                  max_no_conflict_skips: int = 1000, render_mode: str | None = None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is invalid: this env does not render (allowed: None); "
-                             "record trajectories with fe3lite.rollout and view them with viewer/")
-        self.render_mode = None
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r} is invalid: allowed None or 'rgb_array' (a matplotlib "
+                             "frame of the encounter); for whole runs write MCAP logs and open them with viewer/")
+        self.render_mode = render_mode
         self._build(1, scenarios, config, params, generator, max_no_conflict_skips)
+        self._renderer = None
+        if render_mode == "rgb_array":
+            from .gym_render import EncounterRenderer
+
+            self._renderer = EncounterRenderer(self.config.nmac_radius_m, self.config.lookahead_s)
         self.observation_space = _observation_space()
         self.action_space = spaces.Discrete(self.config.n_actions)
         self._episode_over = True
@@ -338,6 +343,8 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         info.update({k: v[0].item() for k, v in self._columns(RESET_INFO, state, flags).items()})
         self._episode_over = False
         self._has_reset = True
+        if self._renderer is not None:
+            self._renderer.reset(state[0])
         return obs[0], info
 
     def _check_action(self, action) -> int:
@@ -366,13 +373,25 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         info = {"scenario_index": int(self._scenario_index[0])}
         info.update({k: v[0].item() for k, v in self._columns(STEP_INFO, state, flags).items()})
         self._episode_over = terminated or truncated
+        if self._renderer is not None:
+            outcome = ("NMAC" if info["nmac"] else "resolved" if info["resolved"] else
+                       "truncated" if truncated else "")
+            self._renderer.record(state[0], outcome)
         return obs[0], reward, terminated, truncated, info
 
     def render(self):
-        return None
+        """``rgb_array`` mode: an (H, W, 3) uint8 frame of the encounter (see ``rl/gym_render.py``);
+        None without a render mode."""
+        if self._renderer is None:
+            return None
+        if not self._has_reset:
+            raise RuntimeError("Fe3liteGymEnv.render() called before reset(): call reset() first")
+        return self._renderer.frame()
 
     def close(self):
         self._episode_over = True
+        if self._renderer is not None:
+            self._renderer.close()
 
 
 class Fe3liteVectorEnv(_Core, VectorEnv):

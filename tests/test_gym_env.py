@@ -48,7 +48,7 @@ def test_check_env_passes_on_single_env():
         warnings.simplefilter("always")
         check_env(Fe3liteGymEnv(), skip_render_check=True)
         # through the registry the env has a spec, which turns on check_env's determinism checks
-        env = gymnasium.make(register(), config=fe3lite.SimConfig())
+        env = gymnasium.make(ENV_ID, config=fe3lite.SimConfig())
         assert isinstance(env.unwrapped, Fe3liteGymEnv)
         check_env(env.unwrapped)
     gym_warnings = [str(w.message) for w in caught if "gymnasium" in w.filename]
