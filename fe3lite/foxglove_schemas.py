@@ -2,13 +2,14 @@
 
 Two kinds:
 
-- Foxglove's well-known schemas ``foxglove.SceneUpdate`` (3-D panel) and
-  ``foxglove.LocationFix`` (Map panel), transcribed from the ``jsonschema`` directory of
+- Foxglove's well-known schemas ``foxglove.SceneUpdate`` and ``foxglove.FrameTransforms``
+  (3-D panel) and ``foxglove.LocationFix`` (Map panel), transcribed from the ``jsonschema`` directory of
   foxglove-sdk (same titles, fields, types and ``required`` lists; the optional lineage
   fields are left out). Foxglove Studio recognises a channel by the schema *name*, so these
   channels render without plugins. The JSON encoding writes times as ``{sec, nsec}``, enums
   as integers, and every primitive list of a ``SceneEntity`` (empty when unused).
-- fe3lite's own raw-number channels (``fe3lite.TrackSample``, ``fe3lite.ScenarioInfo``,
+- fe3lite's own raw-number channels (``fe3lite.TrackSegment``: the samples of a stretch of
+  flight as columns, one array per ``TrackSample`` field; ``fe3lite.ScenarioInfo``,
   ``fe3lite.Event``, ``fe3lite.Outcome``). The sample's columns come from ``layout.STATE``
   so that names, units and meanings are declared once.
 
@@ -202,6 +203,16 @@ LOCATION_FIX = _obj("foxglove.LocationFix", "A navigation satellite fix for any 
              "position_covariance_type"))
 LOCATION_FIX["$comment"] = "Transcribed from foxglove-sdk schemas/jsonschema/LocationFix.json"
 
+_FRAME_TRANSFORM = _obj("foxglove.FrameTransform", "A transform between two reference frames in 3D space", {
+    "timestamp": _time("Timestamp of transform"),
+    "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+    "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+    "translation": _vector3("Translation component of the transform"),
+    "rotation": _quaternion("Rotation component of the transform")})
+FRAME_TRANSFORMS = _obj("foxglove.FrameTransforms", "An array of FrameTransform messages", {
+    "transforms": _array(_FRAME_TRANSFORM, "Array of transforms")})
+FRAME_TRANSFORMS["$comment"] = "Transcribed from foxglove-sdk schemas/jsonschema/FrameTransforms.json"
+
 # ------------------------------------------------------------------ fe3lite channels ---
 
 # state columns copied verbatim into every sample (names, units and meanings from layout.STATE)
@@ -254,6 +265,26 @@ for _name in SAMPLE_STATE_COLUMNS:
 TRACK_SAMPLE = _obj("fe3lite.TrackSample", "One decision step of one scenario: ownship and intruder state, action, "
                     "time to conflict, energy (SI units, scenario frame: x east, y north, z up)", _sample_props)
 
+
+def _column(item, description):
+    return {"type": "array", "items": item, "description": description}
+
+
+_segment_props = {
+    "timestamp": _time("Log time of the segment's first sample"),
+    "scenario": _int("scenario index in the logged set", 0),
+    "segment": _int("segment number within the scenario (0, 1, ...); the track is their concatenation", 0),
+    "samples": _int("number of samples n; every column has n entries", 0),
+}
+for _name, _p in _sample_props.items():
+    if _name in ("timestamp", "scenario"):
+        continue
+    _item = {k: v for k, v in _p.items() if k != "description"}
+    _segment_props[_name] = _column(_item, _p["description"])
+TRACK_SEGMENT = _obj("fe3lite.TrackSegment", "Consecutive decision steps of one scenario as columns (one array per "
+                     "fe3lite.TrackSample field, time order): ownship and intruder state, action, time to conflict, "
+                     "energy (SI units, scenario frame: x east, y north, z up)", _segment_props)
+
 SCENARIO_INFO = _obj("fe3lite.ScenarioInfo", "Definition of one logged scenario, written when it is loaded", {
     "timestamp": _time("Log time at which the scenario starts (its t = 0)"),
     "scenario": _int("scenario index in the logged set", 0),
@@ -297,4 +328,5 @@ for _name in ("connect_time_s", "connect_tc_s", "end_time_s", "end_tc_s", "min_s
 OUTCOME = _obj("fe3lite.Outcome", "Result of one scenario, written when its episode (and fly-out) is over",
                _outcome_props)
 
-SCHEMAS = {s["title"]: s for s in (SCENE_UPDATE, LOCATION_FIX, TRACK_SAMPLE, SCENARIO_INFO, EVENT, OUTCOME)}
+SCHEMAS = {s["title"]: s for s in (SCENE_UPDATE, LOCATION_FIX, FRAME_TRANSFORMS, TRACK_SEGMENT, SCENARIO_INFO, EVENT,
+                                   OUTCOME)}

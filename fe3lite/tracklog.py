@@ -14,26 +14,32 @@ What a file holds (schemas in ``foxglove_schemas``; all JSON-encoded)
 |---|---|---|
 | ``/run/scenarios`` | fe3lite.ScenarioInfo | each scenario, when loaded |
 | ``/run/outcomes`` | fe3lite.Outcome | each scenario, when its batch is over |
-| ``/scenarios/NNNN/state`` | fe3lite.TrackSample | each decision step (raw numbers) |
+| ``/scenarios/NNNN/track`` | fe3lite.TrackSegment | the samples (one per decision step) since the last segment, as columns |
 | ``/scenarios/NNNN/events`` | fe3lite.Event | connected, resolved, nmac, truncated, ... |
-| ``/scenarios/NNNN/scene`` | foxglove.SceneUpdate | routes, origin/destination, tracks, vehicles, NMAC circle |
-| ``/scenarios/NNNN/ownship/fix``, ``.../intruder/fix`` | foxglove.LocationFix | each decision step |
+| ``/scenarios/NNNN/scene`` | foxglove.SceneUpdate | routes, origins/destinations, the vehicles (locked to their frames), track stretches, event markers, the closest approach |
+| ``/scenarios/NNNN/tf`` | foxglove.FrameTransforms | frames ``sNNNN/ownship`` and ``sNNNN/intruder`` at the samples a linear interpolation needs (turns, ends of straight legs) |
+| ``/scenarios/NNNN/ownship/fix``, ``.../intruder/fix`` | foxglove.LocationFix | at the same samples |
 
 plus an MCAP metadata record ``fe3lite.run`` (format, simulator config, seed and scenario
-set, versions, geodetic origin, the caller's metadata).
+set, versions, geodetic origin, log epoch, the caller's metadata).
 
-Time: the scenarios of one simulator batch run side by side, so they share a time base and
-log time = base + scenario time; the next batch starts after the previous one ended. Every
+Time: log time = ``log_epoch_unix_s`` (when the logger was created, so Foxglove shows the
+run's date) + the batch's time base + scenario time. The scenarios of one simulator batch run
+side by side and share a time base; the next batch starts after the previous one ended. Every
 channel is monotone in log time. The simulator flies the approach (before the agent connects)
 inside ``reset``; it is straight route following at constant speed, so its samples are
 interpolated exactly on the route legs and flagged ``interpolated``.
 
-Streaming: MCAP chunks are closed and flushed to the file at least every
-``flush_interval_s`` of wall-clock time and after every batch, so a killed run leaves a
-readable file up to its last flushed chunk (no summary: read it with a streaming reader).
+Cost: each simulator call copies the batch's state to the host once and appends the logged
+rows to array buffers; the messages are built per scenario from arrays when a segment is
+written, so a log costs a few messages per scenario and segment, not several per sample.
 
-Reading the state costs one host copy of ``sim.state``/``sim.flags`` per event: this is for
-evaluation and logged validation passes, not the training hot loop.
+Streaming: the pending samples are written as segments, the MCAP chunk closed and the file
+flushed at least every ``flush_interval_s`` of wall-clock time and after every batch, so a
+killed run leaves a readable file up to its last flushed chunk (no summary: read it with a
+streaming reader). ``flush_interval_s=0`` writes after every simulator call (live mode).
+
+This is for evaluation and logged validation passes, not the training hot loop.
 """
 
 import json
@@ -41,13 +47,14 @@ import math
 import os
 import time
 
+import msgspec
 import numpy as np
 
 from . import foxglove_schemas as fs
 from .layout import F, Phase, S
 
 FORMAT = "fe3lite.tracklog"
-VERSION = 1
+VERSION = 2
 DEFAULT_ORIGIN = (37.4152, -122.0647, 0.0)   # NASA Ames Research Center, Moffett Field (lat, lon deg, alt m)
 FRAME = "world"
 
@@ -187,6 +194,55 @@ def heading_deg(hx, hy):
 
 
 # ------------------------------------------------------------------ the logger -------
+# per-sample float columns of a TrackSegment: state columns (layout.STATE) + the two headings, with the
+# decimals kept in the file (positions to the centimetre, energies to 0.01 J, ...): shorter JSON, and
+# numbers that compress well
+SAMPLE_COLUMNS = fs.SAMPLE_STATE_COLUMNS + ("own_heading_deg", "intr_heading_deg")
+_DECIMALS = {"time_s": 3, "own_x": 2, "own_y": 2, "own_alt": 2, "intr_x": 2, "intr_y": 2, "intr_alt": 2,
+             "own_energy_j": 2, "own_path_m": 2, "dist_to_dest_m": 2, "offset_deg": 3, "range_m": 2, "t_cpa_s": 3,
+             "d_cpa_m": 2, "time_to_conflict_s": 3, "agent_time_s": 3, "reward": 6, "step_energy_j": 3,
+             "extra_energy_j": 2, "own_heading_deg": 3, "intr_heading_deg": 3}
+_STATE_IDX = np.array([getattr(S, k) for k in fs.SAMPLE_STATE_COLUMNS])
+_C = {k: i for i, k in enumerate(SAMPLE_COLUMNS)}
+_EVENT_FLAGS = (("resolved", F.resolved), ("nmac", F.nmac), ("truncated", F.truncated), ("los_after", F.los_after),
+                ("nmac_after", F.nmac_after), ("arrived", F.own_arrived))
+_EDGE_IDX = np.array([c for _, c in _EVENT_FLAGS])
+_MARKED_EVENTS = ("connected", "resolved", "nmac", "truncated", "los_after", "nmac_after")
+_PHASE_NAMES = np.array(Phase.NAMES, dtype=object)
+# compact JSON, NaN and infinities as null; several times faster than the json module on float arrays
+_ENCODE = msgspec.json.Encoder().encode
+
+
+def _headings(hx, hy):
+    return np.remainder(np.degrees(np.arctan2(hx, hy)), 360.0)
+
+
+def _json_columns(block):
+    """(n, C) float64 block -> C lists of floats rounded to the kept decimals (the encoder writes
+    a value that is not finite as null: JSON has no NaN)."""
+    return [np.round(block[:, j], _DECIMALS[name]).tolist() for j, name in enumerate(SAMPLE_COLUMNS)]
+
+
+def _keep_for_playback(t, own, intr, own_h, intr_h, tol_m=0.5, tol_deg=0.1):
+    """Samples a player needs to reproduce the motion by linear interpolation: the first, the last,
+    and every sample that is off the straight line through its neighbours (a turn, a stop) for
+    either vehicle. Straight, constant-speed legs shrink to their end points."""
+    n = len(t)
+    keep = np.ones(n, dtype=bool)
+    if n < 3:
+        return keep
+    w = ((t[1:-1] - t[:-2]) / np.maximum(t[2:] - t[:-2], 1e-9))[:, None]
+    dev = np.zeros(n - 2)
+    for p in (own, intr):
+        pred = p[:-2] + (p[2:] - p[:-2]) * w
+        dev = np.maximum(dev, np.hypot(*(p[1:-1] - pred).T))
+    turn = np.zeros(n - 2)
+    for h in (own_h, intr_h):
+        turn = np.maximum(turn, np.abs((h[2:] - h[:-2] + 180.0) % 360.0 - 180.0))
+    keep[1:-1] = (dev > tol_m) | (turn > tol_deg)
+    return keep
+
+
 class TrackLogger:
     """Streaming MCAP writer of scenario tracks; an ``on_event`` hook for ``rollout.run``.
 
@@ -199,16 +255,22 @@ class TrackLogger:
     max_scenarios: log only the first N scenarios of the run (None: all).
     first_index: scenario index given to the first row of the first batch (e.g. the index in
         the full set when a one-scenario ``select`` is run); rows count up from it.
-    scene / location: write the Foxglove SceneUpdate / LocationFix channels (the raw JSON
-        channels are always written; the viewer needs only those).
-    scene_every: write scene and fix messages every k-th sample (raw samples: every one).
-    flush_interval_s: close the MCAP chunk and flush the file at least this often (wall clock).
+    scene / location: write the Foxglove SceneUpdate + FrameTransforms / LocationFix channels
+        (the raw JSON channels are always written; the viewer needs only those).
+    flush_interval_s: write the pending samples as segments, close the MCAP chunk and flush
+        the file at least this often (wall clock); 0 writes after every simulator call (live).
+    log_epoch_unix_s: log time of the first batch's t = 0, Unix seconds (default: when the
+        logger is created, whole seconds), so that Foxglove shows the run's real date.
+
+    Each event copies the batch's state once to the host and appends the logged rows' samples
+    to array buffers; messages are built per scenario from those arrays when a segment is
+    written (after every batch, and at each flush), not per sample.
     """
 
     def __init__(self, path, *, metadata: dict | None = None, origin=DEFAULT_ORIGIN, scenarios=None,
                  max_scenarios: int | None = None, first_index: int = 0, scene: bool = True,
-                 location: bool = True, scene_every: int = 1, flush_interval_s: float = 1.0,
-                 chunk_size: int = 256 * 1024):
+                 location: bool = True, flush_interval_s: float = 1.0, chunk_size: int = 1024 * 1024,
+                 log_epoch_unix_s: float | None = None):
         from mcap.writer import Writer
 
         self.origin = check_origin(origin)
@@ -218,10 +280,13 @@ class TrackLogger:
             raise TrackLogError(f"max_scenarios={max_scenarios!r} is invalid: must be an int >= 0 or None")
         if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
             raise TrackLogError(f"first_index={first_index!r} is invalid: must be an int >= 0")
-        if not isinstance(scene_every, int) or scene_every < 1:
-            raise TrackLogError(f"scene_every={scene_every!r} is invalid: must be an int >= 1")
         if not (isinstance(flush_interval_s, (int, float)) and flush_interval_s >= 0):
             raise TrackLogError(f"flush_interval_s={flush_interval_s!r} is invalid: must be a number >= 0")
+        if log_epoch_unix_s is None:
+            log_epoch_unix_s = float(int(time.time()))
+        if not (isinstance(log_epoch_unix_s, (int, float)) and math.isfinite(log_epoch_unix_s)
+                and 0 <= log_epoch_unix_s < 2 ** 33):
+            raise TrackLogError(f"log_epoch_unix_s={log_epoch_unix_s!r} is invalid: must be Unix seconds >= 0")
         self.path = os.fspath(path)
         self.user_metadata = dict(metadata or {})
         try:
@@ -230,8 +295,9 @@ class TrackLogger:
             raise TrackLogError(f"metadata must be JSON-serialisable: {e}") from None
         self.scenario_set = scenarios
         self.max_scenarios = max_scenarios
-        self.scene, self.location, self.scene_every = bool(scene), bool(location), scene_every
+        self.scene, self.location = bool(scene), bool(location)
         self.flush_interval_s = float(flush_interval_s)
+        self.log_epoch_unix_s = float(log_epoch_unix_s)
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size)
@@ -244,7 +310,7 @@ class TrackLogger:
         self.first_index = first_index
         self._next_scenario = first_index   # scenario index of the first row of the next batch
         self._batch = -1
-        self._end_s = None          # log time (s) at which the last batch ended
+        self._end_s = None          # log time (s, from the epoch) at which the last batch ended
         self._last_flush = time.monotonic()
         self.samples_written = 0
 
@@ -258,29 +324,27 @@ class TrackLogger:
 
     def _write(self, topic, schema, ns, msg):
         cid = self._channel(topic, schema)
-        self._writer.add_message(cid, ns, json.dumps(msg, separators=(",", ":"), allow_nan=False).encode(), ns)
+        self._writer.add_message(cid, ns, _ENCODE(msg), ns)
 
     def flush(self):
-        """Close the current chunk and push everything written so far to the file."""
+        """Write the pending samples, close the current chunk and push everything to the file."""
         if not self._closed:
+            if self._batch >= 0:
+                self._write_segments(final=False)
             self._writer.flush()
             self._last_flush = time.monotonic()
-
-    def _maybe_flush(self):
-        if time.monotonic() - self._last_flush >= self.flush_interval_s:
-            self.flush()
 
     def _write_run_metadata(self, sim):
         from . import runtime
         from .config import to_dict
 
-        meta_versions = _versions()
         meta = {"format": FORMAT, "format_version": str(VERSION),
                 "origin": json.dumps({"latitude_deg": self.origin[0], "longitude_deg": self.origin[1],
                                       "altitude_m": self.origin[2]}),
-                "sim_config": json.dumps(to_dict(sim.config)), "versions": json.dumps(meta_versions),
+                "sim_config": json.dumps(to_dict(sim.config)), "versions": json.dumps(_versions()),
                 "backend": runtime.current().backend, "batch_size": str(sim.batch_size),
-                "created_unix_s": f"{time.time():.3f}", "user": json.dumps(self.user_metadata)}
+                "created_unix_s": f"{time.time():.3f}", "log_epoch_unix_s": f"{self.log_epoch_unix_s:.3f}",
+                "user": json.dumps(self.user_metadata)}
         ss = self.scenario_set
         if ss is not None:
             meta["scenario_set"] = json.dumps({"generator": ss.generator, "params": ss.params, "seed": ss.seed,
@@ -306,36 +370,32 @@ class TrackLogger:
         if kind != "reset" and self._batch < 0:
             raise TrackLogError(f"got a {kind!r} event before any 'reset': pass the logger to rollout.run as "
                                 "on_event, or call it after every simulator call starting with reset")
-        if kind in ("step", "flyout") and not self._logged_rows(self._rows):
-            return                  # nothing of this batch is logged (max_scenarios): skip the host copy
-        st = sim.state[:rows].detach().cpu().numpy()
-        fl = sim.flags[:rows].detach().cpu().numpy()
         if kind == "reset":
-            self._on_reset(st, fl, rows)
+            n = self._n_logged(rows)
+        else:
+            n = self._L
+        if kind in ("step", "flyout") and n == 0:
+            return                  # nothing of this batch is logged (max_scenarios): skip the host copy
+        st = sim.state[:max(n, 1) if kind != "end" else rows].detach().cpu().numpy()
+        fl = sim.flags[:max(n, 1) if kind != "end" else rows].detach().cpu().numpy()
+        if kind == "reset":
+            self._on_reset(st[:n], fl[:n], rows, n)
         elif kind in ("step", "flyout"):
             self._on_advance(st, fl)
         else:
             self._on_end(st, fl)
-        self._maybe_flush()
+            return
+        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
 
     on_event = __call__
 
-    def _logged_rows(self, rows):
+    def _n_logged(self, rows):
         done = self._next_scenario - self.first_index
-        n = rows if self.max_scenarios is None else max(0, min(rows, self.max_scenarios - done))
-        return range(n)
+        return rows if self.max_scenarios is None else max(0, min(rows, self.max_scenarios - done))
 
     def _ns(self, t_s):
-        return int(round((self._base_s + float(t_s)) * 1e9))
-
-    def _on_reset(self, st, fl, rows):
-        self._batch += 1
-        self._base_s = 0.0 if self._end_s is None else self._end_s + 10.0 * self._dt
-        self._rows = rows
-        self._ids = self._next_scenario + np.arange(rows)
-        self._prev = {}
-        for r in self._logged_rows(rows):
-            self._start_scenario(r, st[r], fl[r])
+        return int(round((self.log_epoch_unix_s + self._base_s + float(t_s)) * 1e9))
 
     def _labels(self, sid):
         ss, row = self.scenario_set, sid - self.first_index
@@ -343,7 +403,48 @@ class TrackLogger:
             return None
         return {k: float(v[row]) for k, v in ss.labels.items()}
 
-    def _start_scenario(self, r, s, f):
+    # -------------------------------------------------------------- sampling ---
+    def _samples_from_state(self, st):
+        """(L, C) sample columns of the current state of the logged rows."""
+        out = np.empty((len(st), len(SAMPLE_COLUMNS)))
+        out[:, :len(_STATE_IDX)] = st[:, _STATE_IDX]
+        out[:, _C["own_heading_deg"]] = _headings(st[:, S.own_hx], st[:, S.own_hy])
+        out[:, _C["intr_heading_deg"]] = _headings(st[:, S.intr_hx], st[:, S.intr_hy])
+        return out
+
+    def _append(self, cols, phase, action, interpolated, valid):
+        self._pend.append((cols, phase, action, interpolated, valid))
+        self.samples_written += int(valid.sum())
+
+    def _on_reset(self, st, fl, rows, n):
+        if self._batch >= 0 and self._pend:
+            self._write_segments(final=False)
+        self._batch += 1
+        self._base_s = 0.0 if self._end_s is None else self._end_s + 10.0 * self._dt
+        self._rows, self._L = rows, n
+        self._ids = self._next_scenario + np.arange(rows)
+        self._pend, self._segment = [], np.zeros(n, dtype=np.int64)
+        self._last_t = np.full(n, -np.inf)
+        self._prev_flags = fl.copy()
+        self._markers = [[] for _ in range(n)]
+        self._last_drawn = [None] * n                    # (own xyz, intr xyz, connected) of the last drawn point
+        self._closest = np.full(n, np.inf), np.zeros((n, 6))
+        if n == 0:
+            return
+        for r in range(n):
+            self._scenario_info(r, st[r])
+        self._approach(st, fl)
+        cur = self._samples_from_state(st)
+        self._append(cur, fl[:, F.phase].copy(), fl[:, F.last_action].astype(np.int64), np.zeros(n, bool),
+                     np.ones(n, bool))
+        self._last_t = st[:, S.time_s].astype(np.float64)
+        for r in range(n):
+            ph = fl[r, F.phase]
+            names = ["connected"] if ph == Phase.CONNECTED else ["no_conflict"] if ph == Phase.NO_CONFLICT else []
+            names += [name for name, col in _EVENT_FLAGS if fl[r, col]]
+            self._events(r, st[r], names)
+
+    def _scenario_info(self, r, s):
         sid = int(self._ids[r])
         t0 = self._ns(0.0)
         labels = self._labels(sid)
@@ -363,89 +464,68 @@ class TrackLogger:
                 "nmac_radius_m": self._nmac_r, "nmac_height_m": self._nmac_h, "lookahead_s": self._lookahead}
         self._write("/run/scenarios", "fe3lite.ScenarioInfo", t0, info)
         if self.scene:
-            self._static_scene(sid, t0, s)
-        # the approach, flown inside reset: straight route legs at constant ground speed
-        t_now = float(s[S.time_s])
-        own0 = np.array([s[S.own_x0], s[S.own_y0]], dtype=np.float64)
-        own1 = np.array([s[S.own_x], s[S.own_y]], dtype=np.float64)
-        intr0 = np.array([s[S.intr_x0], s[S.intr_y0]], dtype=np.float64)
-        intr1 = np.array([s[S.intr_x], s[S.intr_y]], dtype=np.float64)
-        intr_dest = np.array([s[S.intr_xd], s[S.intr_yd]], dtype=np.float64)
-        own_dest = np.array([s[S.own_xd], s[S.own_yd]], dtype=np.float64)
-        t_own = float(s[S.arrival_time_s]) if f[F.own_arrived] and s[S.arrival_time_s] > 0 else t_now
-        t_intr = float(s[S.intr_arrival_time_s]) if f[F.intr_arrived] else t_now
-        intr_end = intr_dest if f[F.intr_arrived] else intr1
-        n_interp = int(math.ceil(t_now / self._dt - 1e-6)) if t_now > 0 else 0
-        self._prev[r] = None
-        for k in range(n_interp):
+            self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", t0,
+                        {"deletions": [], "entities": self._static_entities(sid, _stamp(t0), s)})
+
+    def _approach(self, st, fl):
+        """The approach, flown inside reset: straight route legs at constant ground speed,
+        sampled at the decision rate (all logged rows at once) and flagged interpolated."""
+        t_now = st[:, S.time_s].astype(np.float64)
+        n_interp = np.where(t_now > 0, np.ceil(t_now / self._dt - 1e-6), 0).astype(np.int64)
+        m = int(n_interp.max(initial=0))
+        if m == 0:
+            return
+        own_arr = fl[:, F.own_arrived].astype(bool) & (st[:, S.arrival_time_s] > 0)
+        t_own = np.where(own_arr, st[:, S.arrival_time_s], t_now)
+        intr_arr = fl[:, F.intr_arrived].astype(bool)
+        t_intr = np.where(intr_arr, st[:, S.intr_arrival_time_s], t_now)
+        own0, own1 = st[:, [S.own_x0, S.own_y0]].astype(np.float64), st[:, [S.own_x, S.own_y]].astype(np.float64)
+        intr0 = st[:, [S.intr_x0, S.intr_y0]].astype(np.float64)
+        intr1 = np.where(intr_arr[:, None], st[:, [S.intr_xd, S.intr_yd]], st[:, [S.intr_x, S.intr_y]])
+        own_dest = st[:, [S.own_xd, S.own_yd]].astype(np.float64)
+        n = len(st)
+        head = self._samples_from_state(st)
+        for k in range(m):
             t = k * self._dt
-            a_o = min(t / t_own, 1.0) if t_own > 0 else 1.0
-            a_i = min(t / t_intr, 1.0) if t_intr > 0 else 1.0
+            a_o = np.where(t_own > 0, np.minimum(t / np.where(t_own > 0, t_own, 1.0), 1.0), 1.0)[:, None]
+            a_i = np.where(t_intr > 0, np.minimum(t / np.where(t_intr > 0, t_intr, 1.0), 1.0), 1.0)[:, None]
             po = own0 + (own1 - own0) * a_o
-            pi = intr0 + (intr_end - intr0) * a_i
-            frac = t / t_now
-            sample = {"time_s": t, "own_x": po[0], "own_y": po[1], "own_alt": s[S.own_alt], "intr_x": pi[0],
-                      "intr_y": pi[1], "intr_alt": s[S.intr_alt], "own_energy_j": s[S.own_energy_j] * frac,
-                      "own_path_m": s[S.own_path_m] * frac, "dist_to_dest_m": np.linalg.norm(own_dest - po),
-                      "offset_deg": 0.0, "range_m": np.linalg.norm(pi - po), "t_cpa_s": math.nan,
-                      "d_cpa_m": math.nan, "time_to_conflict_s": self._lookahead, "agent_time_s": 0.0,
-                      "reward": math.nan, "step_energy_j": math.nan, "extra_energy_j": math.nan}
-            self._sample(r, sid, sample, s, f, phase=Phase.APPROACH, action=-1, interpolated=True)
-        self._sample(r, sid, {k: s[getattr(S, k)] for k in fs.SAMPLE_STATE_COLUMNS}, s, f,
-                     phase=int(f[F.phase]), action=int(f[F.last_action]), interpolated=False)
-        self._events(r, sid, s, f, None)
+            pi = intr0 + (intr1 - intr0) * a_i
+            frac = t / np.where(t_now > 0, t_now, 1.0)
+            c = np.full((n, len(SAMPLE_COLUMNS)), np.nan)
+            c[:, _C["time_s"]] = t
+            c[:, _C["own_x"]], c[:, _C["own_y"]], c[:, _C["own_alt"]] = po[:, 0], po[:, 1], st[:, S.own_alt]
+            c[:, _C["intr_x"]], c[:, _C["intr_y"]], c[:, _C["intr_alt"]] = pi[:, 0], pi[:, 1], st[:, S.intr_alt]
+            c[:, _C["own_energy_j"]] = st[:, S.own_energy_j] * frac
+            c[:, _C["own_path_m"]] = st[:, S.own_path_m] * frac
+            c[:, _C["dist_to_dest_m"]] = np.hypot(*(own_dest - po).T)
+            c[:, _C["offset_deg"]] = 0.0
+            c[:, _C["range_m"]] = np.hypot(*(pi - po).T)
+            c[:, _C["time_to_conflict_s"]] = self._lookahead
+            c[:, _C["agent_time_s"]] = 0.0
+            c[:, _C["own_heading_deg"]] = head[:, _C["own_heading_deg"]]
+            c[:, _C["intr_heading_deg"]] = head[:, _C["intr_heading_deg"]]
+            self._append(c, np.full(n, Phase.APPROACH), np.full(n, -1, np.int64), np.ones(n, bool), k < n_interp)
 
     def _on_advance(self, st, fl):
-        for r in self._logged_rows(self._rows):
-            prev = self._prev.get(r)
-            s, f = st[r], fl[r]
-            if prev is None or float(s[S.time_s]) <= prev["time_s"] + 1e-6:
-                continue   # this row did not move (ended, waiting for the batch, or arrived)
-            sid = int(self._ids[r])
-            self._sample(r, sid, {k: s[getattr(S, k)] for k in fs.SAMPLE_STATE_COLUMNS}, s, f,
-                         phase=int(f[F.phase]), action=int(f[F.last_action]), interpolated=False)
-            self._events(r, sid, s, f, prev["flags"])
+        n = self._L
+        st, fl = st[:n], fl[:n]
+        t = st[:, S.time_s].astype(np.float64)
+        moved = t > self._last_t + 1e-6       # rows that ended, wait for the batch or arrived do not move
+        if not moved.any():
+            return
+        self._append(self._samples_from_state(st), fl[:, F.phase].copy(), fl[:, F.last_action].astype(np.int64),
+                     np.zeros(n, bool), moved)
+        self._last_t = np.where(moved, t, self._last_t)
+        edges = (fl[:, _EDGE_IDX] != 0) & (self._prev_flags[:, _EDGE_IDX] == 0) & moved[:, None]
+        self._prev_flags = np.where(moved[:, None], fl, self._prev_flags)
+        for r in np.flatnonzero(edges.any(axis=1)):
+            self._events(r, st[r], [_EVENT_FLAGS[j][0] for j in np.flatnonzero(edges[r])])
 
-    def _sample(self, r, sid, vals, s, f, *, phase, action, interpolated):
-        t = float(vals["time_s"])
-        ns = self._ns(t)
-        oh = heading_deg(s[S.own_hx], s[S.own_hy])
-        ih = heading_deg(s[S.intr_hx], s[S.intr_hy])
-        msg = {"timestamp": _stamp(ns), "scenario": sid, "phase": Phase.NAMES[phase], "interpolated": interpolated,
-               "action": action, "own_heading_deg": round(oh, 4), "intr_heading_deg": round(ih, 4)}
-        msg.update({k: _num(vals[k]) for k in fs.SAMPLE_STATE_COLUMNS})
-        self._write(f"/scenarios/{sid:04d}/state", "fe3lite.TrackSample", ns, msg)
-        self.samples_written += 1
-        prev = self._prev.get(r)
-        n = 0 if prev is None else prev["n"] + 1
-        pos = (float(vals["own_x"]), float(vals["own_y"]), float(vals["own_alt"]),
-               float(vals["intr_x"]), float(vals["intr_y"]), float(vals["intr_alt"]))
-        if n % self.scene_every == 0 or prev is None:
-            seg_from = prev["drawn_pos"] if prev is not None else None
-            seg_connected = prev["drawn_phase"] == Phase.CONNECTED if prev is not None else False
-            if self.scene:
-                self._dynamic_scene(sid, ns, n, pos, seg_from, seg_connected, oh, ih, msg, s, phase)
-            if self.location:
-                self._fixes(sid, ns, pos, oh, ih)
-            drawn_pos, drawn_phase = pos, phase
-        else:
-            drawn_pos, drawn_phase = prev["drawn_pos"], prev["drawn_phase"]
-        self._prev[r] = {"time_s": t, "n": n, "flags": f.copy(), "drawn_pos": drawn_pos, "drawn_phase": drawn_phase,
-                         "phase": phase}
-
-    def _events(self, r, sid, s, f, old):
-        def edge(col):
-            return bool(f[col]) and (old is None or not old[col])
-
-        names = []
-        if old is None and f[F.phase] == Phase.CONNECTED:
-            names.append("connected")
-        elif old is None and f[F.phase] == Phase.NO_CONFLICT:
-            names.append("no_conflict")
-        for name, col in (("resolved", F.resolved), ("nmac", F.nmac), ("truncated", F.truncated),
-                          ("los_after", F.los_after), ("nmac_after", F.nmac_after), ("arrived", F.own_arrived)):
-            if edge(col):
-                names.append(name)
+    def _events(self, r, s, names):
+        if not names:
+            return
+        sid = int(self._ids[r])
         t = float(s[S.time_s])
         ns = self._ns(t)
         for name in names:
@@ -454,19 +534,132 @@ class TrackLogger:
                   "intr_y": _num(s[S.intr_y]),
                   "time_to_conflict_s": _num(0.0 if name == "nmac" else s[S.time_to_conflict_s])}
             self._write(f"/scenarios/{sid:04d}/events", "fe3lite.Event", ns, ev)
-            if self.scene and name in ("connected", "resolved", "nmac", "truncated", "los_after", "nmac_after"):
-                rgba = CONFLICT_RGBA if "nmac" in name or name == "los_after" else (0.1, 0.6, 0.2, 1.0)
-                z = float(s[S.own_alt])
-                ent = entity(f"event/{name}", _stamp(ns), spheres=[sphere(s[S.own_x], s[S.own_y], z, 90.0, rgba)],
-                             texts=[text(s[S.own_x], s[S.own_y], z + 120.0, name.upper(), rgba)])
-                self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", ns,
-                            {"deletions": [], "entities": [ent]})
+            if self.scene and name in _MARKED_EVENTS:
+                self._markers[r].append((name, float(s[S.own_x]), float(s[S.own_y]), float(s[S.own_alt])))
+
+    # -------------------------------------------------------------- segments ---
+    def _write_segments(self, final):
+        """Write every logged row's pending samples: one TrackSegment, one SceneUpdate, the
+        playback transforms and fixes per scenario."""
+        pend, self._pend = self._pend, []
+        if not pend or self._L == 0:
+            return
+        cols = np.stack([p[0] for p in pend])            # (E, L, C)
+        phase = np.stack([p[1] for p in pend])           # (E, L)
+        action = np.stack([p[2] for p in pend])
+        interp = np.stack([p[3] for p in pend])
+        valid = np.stack([p[4] for p in pend])
+        for r in range(self._L):
+            sel = valid[:, r]
+            if not sel.any():
+                continue
+            block = cols[sel, r]
+            self._segment_messages(r, block, phase[sel, r], action[sel, r], interp[sel, r])
+            self._segment[r] += 1
+
+    def _segment_messages(self, r, block, phase, action, interp):
+        sid = int(self._ids[r])
+        t = block[:, _C["time_s"]]
+        ns0 = self._ns(t[0])
+        msg = {"timestamp": _stamp(ns0), "scenario": sid, "segment": int(self._segment[r]), "samples": len(t),
+               "phase": _PHASE_NAMES[phase].tolist(), "interpolated": interp.tolist(), "action": action.tolist()}
+        msg.update(zip(SAMPLE_COLUMNS, _json_columns(block)))
+        self._write(f"/scenarios/{sid:04d}/track", "fe3lite.TrackSegment", ns0, msg)
+        rng = block[:, _C["range_m"]]
+        if np.isfinite(rng).any():
+            k = int(np.nanargmin(rng))
+            if rng[k] < self._closest[0][r]:
+                self._closest[0][r] = rng[k]
+                self._closest[1][r] = block[k, [_C["own_x"], _C["own_y"], _C["own_alt"], _C["intr_x"],
+                                                _C["intr_y"], _C["intr_alt"]]]
+        if not (self.scene or self.location):
+            return
+        own = block[:, [_C["own_x"], _C["own_y"], _C["own_alt"]]]
+        intr = block[:, [_C["intr_x"], _C["intr_y"], _C["intr_alt"]]]
+        oh, ih = block[:, _C["own_heading_deg"]], block[:, _C["intr_heading_deg"]]
+        connected = phase == Phase.CONNECTED
+        keep = _keep_for_playback(t, own[:, :2], intr[:, :2], oh, ih)
+        keep[1:] |= connected[1:] != connected[:-1]      # where the track's colour changes
+        keep = np.flatnonzero(keep)
+        if self.scene:
+            self._scene_segment(r, sid, ns0, own[keep], intr[keep], connected[keep])
+            for k in keep:
+                ns = self._ns(t[k])
+                st = _stamp(ns)
+                tfs = [{"timestamp": st, "parent_frame_id": FRAME, "child_frame_id": f"s{sid:04d}/{who}",
+                        "translation": _v(*p[k]), "rotation": _yaw_quat(h[k])}
+                       for who, p, h in (("ownship", own, oh), ("intruder", intr, ih))]
+                self._write(f"/scenarios/{sid:04d}/tf", "foxglove.FrameTransforms", ns, {"transforms": tfs})
+        if self.location:
+            lat, lon, alt = enu_to_geodetic(np.r_[own[keep, 0], intr[keep, 0]], np.r_[own[keep, 1], intr[keep, 1]],
+                                            np.r_[own[keep, 2], intr[keep, 2]], self.origin)
+            m = len(keep)
+            for who, off, h, rgba in (("ownship", 0, oh, OWN_RGBA), ("intruder", m, ih, INTR_RGBA)):
+                topic = f"/scenarios/{sid:04d}/{who}/fix"
+                for j, k in enumerate(keep):
+                    ns = self._ns(t[k])
+                    self._write(topic, "foxglove.LocationFix", ns, {
+                        "timestamp": _stamp(ns), "frame_id": who, "latitude": round(float(lat[off + j]), 9),
+                        "longitude": round(float(lon[off + j]), 9), "altitude": round(float(alt[off + j]), 3),
+                        "position_covariance": [0.0] * 9, "position_covariance_type": 0,
+                        "heading": round(math.radians(h[k]), 6), "color": _c(rgba)})
+
+    # -------------------------------------------------------------- Foxglove scene ---
+    def _static_entities(self, sid, st, s):
+        """Routes, origins, destinations, the conflict point, and the two vehicles locked to their
+        playback frames (``sNNNN/ownship``, ``sNNNN/intruder``, moved by ``/scenarios/NNNN/tf``)."""
+        zo, zi = float(s[S.own_alt]), float(s[S.intr_alt])
+        ents = [
+            entity("routes", st, lines=[
+                line([(s[S.own_x0], s[S.own_y0], zo), (s[S.own_xd], s[S.own_yd], zo),
+                      (s[S.intr_x0], s[S.intr_y0], zi), (s[S.intr_xd], s[S.intr_yd], zi)], ROUTE_RGBA, 2.0,
+                     kind=2, scale_invariant=True)]),
+            entity("conflict_point", st, spheres=[sphere(s[S.cp_x], s[S.cp_y], zo, 80.0, CONFLICT_RGBA)],
+                   texts=[text(s[S.cp_x], s[S.cp_y], zo + 150.0, "conflict point", CONFLICT_RGBA)]),
+        ]
+        for who, pre, z, rgba in (("ownship", "own", zo, OWN_RGBA), ("intruder", "intr", zi, INTR_RGBA)):
+            for end, key, label in (("origin", "0", "O"), ("destination", "d", "D")):
+                x, y = s[getattr(S, f"{pre}_x{key}")], s[getattr(S, f"{pre}_y{key}")]
+                ents.append(entity(f"{who}/{end}", st, cubes=[cube(x, y, z, 120.0, rgba)],
+                                   texts=[text(x, y, z + 150.0, f"{label} {who}", rgba)]))
+            prims = {"spheres": [sphere(0, 0, 0, 60.0, rgba)], "arrows": [arrow(0, 0, 0, 90.0, 400.0, rgba)]}
+            if who == "intruder":   # its protected zone: the NMAC cylinder the ownship must stay out of
+                prims["cylinders"] = [disc(0, 0, 0, self._nmac_r, NMAC_RGBA)]
+            e = entity(who, st, **prims)
+            e["frame_id"], e["frame_locked"] = f"s{sid:04d}/{who}", True
+            ents.append(e)
+        return ents
+
+    def _scene_segment(self, r, sid, ns, own, intr, connected):
+        """The segment's stretch of both tracks through the kept samples (joined to the previous
+        stretch; the ownship's agent-controlled part brighter), and markers of its events."""
+        st = _stamp(ns)
+        prev = self._last_drawn[r]
+        if prev is not None:
+            own, intr = np.vstack([prev[0], own]), np.vstack([prev[1], intr])
+            connected = np.r_[prev[2], connected]
+        self._last_drawn[r] = (own[-1], intr[-1], connected[-1])
+        seg = int(self._segment[r])
+        ents = []
+        if len(own) >= 2:
+            own_l = line(own, OWN_RGBA, 3.0, scale_invariant=True)
+            own_l["colors"] = [_c(OWN_CONNECTED_RGBA if c else OWN_RGBA) for c in connected]
+            ents.append(entity(f"ownship/track/{seg:05d}", st, lines=[own_l]))
+            ents.append(entity(f"intruder/track/{seg:05d}", st, lines=[line(intr, INTR_RGBA, 3.0,
+                                                                             scale_invariant=True)]))
+        for name, x, y, z in self._markers[r]:
+            rgba = CONFLICT_RGBA if "nmac" in name or name == "los_after" else (0.1, 0.6, 0.2, 1.0)
+            ents.append(entity(f"event/{name}", st, spheres=[sphere(x, y, z, 90.0, rgba)],
+                               texts=[text(x, y, z + 120.0, name.upper(), rgba)]))
+        self._markers[r] = []
+        if ents:
+            self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", ns, {"deletions": [], "entities": ents})
 
     def _on_end(self, st, fl):
-        logged = list(self._logged_rows(self._rows))
-        t_end = max([float(st[r, S.time_s]) for r in range(self._rows)] or [0.0])
+        self._write_segments(final=True)
+        t_end = float(st[:self._rows, S.time_s].max()) if self._rows else 0.0
         ns = self._ns(t_end)
-        for r in logged:
+        for r in range(self._L):
             s, f = st[r], fl[r]
             sid = int(self._ids[r])
             ph = int(f[F.phase])
@@ -484,87 +677,34 @@ class TrackLogger:
                           "extra_energy_j"):
                     msg[k] = None
             self._write("/run/outcomes", "fe3lite.Outcome", ns, msg)
+            d, p = self._closest[0][r], self._closest[1][r]
+            if self.scene and math.isfinite(d):
+                rgba = CONFLICT_RGBA if d < self._nmac_r else (0.3, 0.3, 0.3, 1.0)
+                mid = (p[:3] + p[3:]) / 2
+                ent = entity("closest_approach", _stamp(ns), lines=[line([p[:3], p[3:]], rgba, 2.0,
+                                                                           scale_invariant=True)],
+                             texts=[text(mid[0], mid[1], mid[2] + 120.0, f"closest {d:.0f} m", rgba)])
+                self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", ns,
+                            {"deletions": [], "entities": [ent]})
         self._end_s = self._base_s + t_end
         self._next_scenario += self._rows
-        self.flush()
-
-    # -------------------------------------------------------------- Foxglove scene ---
-    def _static_scene(self, sid, ns, s):
-        st = _stamp(ns)
-        zo, zi = float(s[S.own_alt]), float(s[S.intr_alt])
-        ents = [
-            entity("routes", st, lines=[
-                line([(s[S.own_x0], s[S.own_y0], zo), (s[S.own_xd], s[S.own_yd], zo),
-                      (s[S.intr_x0], s[S.intr_y0], zi), (s[S.intr_xd], s[S.intr_yd], zi)], ROUTE_RGBA, 2.0,
-                     kind=2, scale_invariant=True)]),
-            entity("ownship/origin", st, cubes=[cube(s[S.own_x0], s[S.own_y0], zo, 120.0, OWN_RGBA)],
-                   texts=[text(s[S.own_x0], s[S.own_y0], zo + 150.0, "O own", OWN_RGBA)]),
-            entity("ownship/destination", st, cubes=[cube(s[S.own_xd], s[S.own_yd], zo, 120.0, OWN_RGBA)],
-                   texts=[text(s[S.own_xd], s[S.own_yd], zo + 150.0, "D own", OWN_RGBA)]),
-            entity("intruder/origin", st, cubes=[cube(s[S.intr_x0], s[S.intr_y0], zi, 120.0, INTR_RGBA)],
-                   texts=[text(s[S.intr_x0], s[S.intr_y0], zi + 150.0, "O intruder", INTR_RGBA)]),
-            entity("intruder/destination", st, cubes=[cube(s[S.intr_xd], s[S.intr_yd], zi, 120.0, INTR_RGBA)],
-                   texts=[text(s[S.intr_xd], s[S.intr_yd], zi + 150.0, "D intruder", INTR_RGBA)]),
-            entity("conflict_point", st, spheres=[sphere(s[S.cp_x], s[S.cp_y], zo, 80.0, CONFLICT_RGBA)],
-                   texts=[text(s[S.cp_x], s[S.cp_y], zo + 150.0, "conflict point", CONFLICT_RGBA)]),
-        ]
-        self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", ns, {"deletions": [], "entities": ents})
-
-    def _dynamic_scene(self, sid, ns, n, pos, seg_from, seg_connected, oh, ih, msg, s, phase):
-        st = _stamp(ns)
-        ox, oy, oz, ix, iy, iz = pos
-        ents = [
-            entity("ownship", st, spheres=[sphere(ox, oy, oz, 60.0, OWN_RGBA)],
-                   arrows=[arrow(ox, oy, oz, oh, 400.0, OWN_RGBA)]),
-            entity("intruder", st, spheres=[sphere(ix, iy, iz, 60.0, INTR_RGBA)],
-                   arrows=[arrow(ix, iy, iz, ih, 400.0, INTR_RGBA)]),
-            entity("ownship/nmac_zone", st, cylinders=[disc(ox, oy, oz, self._nmac_r, NMAC_RGBA)]),
-        ]
-        tc, off = msg["time_to_conflict_s"], msg["offset_deg"]
-        label = f"t={msg['time_s']:.0f} s  {Phase.NAMES[phase]}"
-        if off is not None:
-            label += f"  offset {off:+.0f} deg"
-        if tc is not None:
-            label += f"  t_c {tc:.0f} s"
-        ents.append(entity("ownship/label", st, texts=[text(ox, oy, oz + 250.0, label, OWN_RGBA)]))
-        deletions = []
-        t_cpa = msg["t_cpa_s"]
-        if phase == Phase.CONNECTED and tc is not None and tc < self._lookahead and t_cpa is not None:
-            vx = float(s[S.own_airspeed] * s[S.own_hx] + s[S.wind_x])
-            vy = float(s[S.own_airspeed] * s[S.own_hy] + s[S.wind_y])
-            tt = min(max(t_cpa, 0.0), self._lookahead)
-            ents.append(entity("predicted_conflict", st,
-                               spheres=[sphere(ox + vx * tt, oy + vy * tt, oz, 70.0, CONFLICT_RGBA)]))
-        else:
-            deletions.append({"timestamp": st, "type": 0, "id": "predicted_conflict"})
-        if seg_from is not None:
-            rgba, width = (OWN_CONNECTED_RGBA, 5.0) if seg_connected else (OWN_RGBA, 3.0)
-            ents.append(entity(f"ownship/track/{n:05d}", st, lines=[
-                line([seg_from[:3], pos[:3]], rgba, width, scale_invariant=True)]))
-            ents.append(entity(f"intruder/track/{n:05d}", st, lines=[
-                line([seg_from[3:], pos[3:]], INTR_RGBA, 3.0, scale_invariant=True)]))
-        self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", ns,
-                    {"deletions": deletions, "entities": ents})
-
-    def _fixes(self, sid, ns, pos, oh, ih):
-        lat, lon, alt = enu_to_geodetic([pos[0], pos[3]], [pos[1], pos[4]], [pos[2], pos[5]], self.origin)
-        for i, (who, hdg, rgba) in enumerate((("ownship", oh, OWN_RGBA), ("intruder", ih, INTR_RGBA))):
-            fix = {"timestamp": _stamp(ns), "frame_id": who, "latitude": round(float(lat[i]), 9),
-                   "longitude": round(float(lon[i]), 9), "altitude": round(float(alt[i]), 3),
-                   "position_covariance": [0.0] * 9, "position_covariance_type": 0,
-                   "heading": round(math.radians(hdg), 6), "color": _c(rgba)}
-            self._write(f"/scenarios/{sid:04d}/{who}/fix", "foxglove.LocationFix", ns, fix)
+        self._writer.flush()
+        self._last_flush = time.monotonic()
 
     # -------------------------------------------------------------- closing ---
     def close(self):
-        """Write the summary and index and close the file (idempotent)."""
+        """Write the pending samples, the summary and index, and close the file (idempotent)."""
         if self._closed:
             return
-        self._closed = True
         try:
-            self._writer.finish()
+            if self._batch >= 0:
+                self._write_segments(final=False)
         finally:
-            self._file.close()
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
 
     def __enter__(self):
         return self
@@ -579,7 +719,7 @@ def log_rollout(sim, scenarios, policy, path, metadata: dict | None = None, *, o
     """Run ``policy`` on ``scenarios`` with ``rollout.run`` and write the tracks to ``path``.
 
     Returns the ``rollout.Outcomes``, exactly as ``rollout.run`` would. logger_options go to
-    ``TrackLogger`` (max_scenarios, scene, location, scene_every, flush_interval_s)."""
+    ``TrackLogger`` (max_scenarios, scene, location, flush_interval_s, log_epoch_unix_s)."""
     from . import rollout
     from .scenarios import ScenarioSet
 

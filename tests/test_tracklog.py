@@ -38,6 +38,18 @@ def _messages(path, log_time_order=True):
         return [(s, c, m) for s, c, m in r.iter_messages(log_time_order=log_time_order)]
 
 
+def _samples(msgs, i):
+    """Scenario i's samples as dicts, from its TrackSegment messages (columns)."""
+    out = []
+    for _, c, m in msgs:
+        if c.topic == f"/scenarios/{i:04d}/track":
+            seg = json.loads(m.data)
+            cols = {k: v for k, v in seg.items() if isinstance(v, list)}
+            assert all(len(v) == seg["samples"] for v in cols.values())
+            out += [{k: v[j] for k, v in cols.items()} for j in range(seg["samples"])]
+    return out
+
+
 def _validators():
     return {name: jsonschema.Draft202012Validator(schema) for name, schema in fs.SCHEMAS.items()}
 
@@ -49,16 +61,16 @@ def test_log_reads_back_with_the_official_reader(run):
         summary = r.get_summary()
         meta = {m.name: m.metadata for m in r.iter_metadata()}
         msgs = list(r.iter_messages())
-    assert summary.statistics.message_count == len(msgs) > 1000
+    assert summary.statistics.message_count == len(msgs) > 50
     names = {s.name for s in summary.schemas.values()}
     assert names == set(fs.SCHEMAS)
     topics = {c.topic for c in summary.channels.values()}
     for i in range(len(scen)):
-        for t in ("state", "events", "scene", "ownship/fix", "intruder/fix"):
+        for t in ("track", "events", "scene", "tf", "ownship/fix", "intruder/fix"):
             assert f"/scenarios/{i:04d}/{t}" in topics
     assert {"/run/scenarios", "/run/outcomes"} <= topics
     run_meta = meta["fe3lite.run"]
-    assert run_meta["format"] == "fe3lite.tracklog" and run_meta["format_version"] == "1"
+    assert run_meta["format"] == "fe3lite.tracklog" and run_meta["format_version"] == "2"
     assert json.loads(run_meta["sim_config"]) == to_dict(sim.config)
     assert run_meta["seed"] == str(SEED)
     assert json.loads(run_meta["scenario_set"])["params"]["distance_past_conflict_m"] == 1000.0
@@ -66,6 +78,9 @@ def test_log_reads_back_with_the_official_reader(run):
     assert versions["taichi"] == "1.7.4" and "mcap" in versions and "torch" in versions
     assert json.loads(run_meta["user"]) == {"run": "test", "seed": SEED, "policy": "mixed_policy"}
     assert json.loads(run_meta["origin"]) == {"latitude_deg": 52.0, "longitude_deg": 4.5, "altitude_m": 10.0}
+    # log times carry a real date: the logger's epoch (today), not 1970
+    epoch = float(run_meta["log_epoch_unix_s"])
+    assert abs(epoch - time.time()) < 3600 and min(m.log_time for _, _, m in msgs) >= epoch * 1e9
 
 
 def test_every_message_conforms_to_the_schema_it_claims(run):
@@ -82,7 +97,8 @@ def test_every_message_conforms_to_the_schema_it_claims(run):
             checked[schema.name] = checked.get(schema.name, 0) + 1
     assert registered == fs.SCHEMAS     # the file carries exactly the schemas we validate against
     assert set(checked) == set(fs.SCHEMAS)
-    assert checked["foxglove.SceneUpdate"] > 500 and checked["foxglove.LocationFix"] > 1000
+    assert checked["foxglove.SceneUpdate"] >= 8 and checked["foxglove.LocationFix"] >= 16
+    assert checked["fe3lite.TrackSegment"] >= 4 and checked["foxglove.FrameTransforms"] >= 8
 
 
 def test_schemas_reject_what_foxglove_would_not_read():
@@ -132,8 +148,9 @@ def test_timestamps_are_monotone(run):
     infos = [json.loads(m.data) for _, c, m in _messages(path) if c.topic == "/run/scenarios"]
     assert [i["batch"] for i in infos] == [0, 0, 0, 1]
     batch0_end = max(m.log_time for _, c, m in _messages(path) if c.topic in
-                     {f"/scenarios/{k:04d}/state" for k in range(3)})
-    assert infos[3]["time_base_s"] * 1e9 > batch0_end
+                     {f"/scenarios/{k:04d}/tf" for k in range(3)})
+    run_meta = {m.name: m.metadata for m in make_reader(open(path, "rb")).iter_metadata()}["fe3lite.run"]
+    assert (float(run_meta["log_epoch_unix_s"]) + infos[3]["time_base_s"]) * 1e9 > batch0_end
 
 
 def test_log_content_matches_the_simulator(run):
@@ -150,7 +167,7 @@ def test_log_content_matches_the_simulator(run):
         assert want == ("nmac" if holds_route else "resolved")
         assert o["extra_energy_j"] == pytest.approx(out["extra_energy_j"][i], rel=1e-6)
         assert o["steps"] == out["steps"][i]
-        samples = [json.loads(m.data) for _, c, m in msgs if c.topic == f"/scenarios/{i:04d}/state"]
+        samples = _samples(msgs, i)
         t = np.array([s["time_s"] for s in samples])
         # one sample per decision step; an NMAC or the arrival may end a step early
         steps = np.diff(t)
@@ -216,8 +233,8 @@ def test_bad_arguments_are_refused_by_name(tmp_path):
         tracklog.TrackLogger(tmp_path / "a.mcap", metadata={"x": object()})
     with pytest.raises(tracklog.TrackLogError, match="max_scenarios"):
         tracklog.TrackLogger(tmp_path / "b.mcap", max_scenarios=-1)
-    with pytest.raises(tracklog.TrackLogError, match="scene_every"):
-        tracklog.TrackLogger(tmp_path / "c.mcap", scene_every=0)
+    with pytest.raises(tracklog.TrackLogError, match="log_epoch_unix_s"):
+        tracklog.TrackLogger(tmp_path / "c.mcap", log_epoch_unix_s=float("nan"))
     sim = fe3lite.Simulator(2)
     with tracklog.TrackLogger(tmp_path / "d.mcap") as log:
         with pytest.raises(tracklog.TrackLogError, match="event kind 'jump'"):
@@ -239,8 +256,8 @@ def test_max_scenarios_first_index_and_raw_only(tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic for c in summary.channels.values()}
-    assert topics == {"/run/scenarios", "/run/outcomes", "/scenarios/0010/state", "/scenarios/0010/events",
-                      "/scenarios/0011/state", "/scenarios/0011/events"}
+    assert topics == {"/run/scenarios", "/run/outcomes", "/scenarios/0010/track", "/scenarios/0010/events",
+                      "/scenarios/0011/track", "/scenarios/0011/events"}
     infos = [json.loads(m.data) for _, c, m in _messages(path) if c.topic == "/run/scenarios"]
     assert [i["scenario"] for i in infos] == [10, 11]
     assert infos[1]["relative_heading_deg"] == pytest.approx(scen.labels["relative_heading_deg"][1])
@@ -343,3 +360,24 @@ def test_live_entry_point_writes_the_chosen_scenario(tmp_path, capsys):
     assert "out of range" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="offset:x"):
         main(["eval", "--policy", "offset:x", "--count", "2", "--arch", "cpu", "--out", str(tmp_path / "y.mcap")])
+
+
+def test_playback_transforms_reproduce_the_tracks_by_interpolation(run):
+    """Foxglove moves the vehicles by interpolating the /tf transforms linearly: the few samples
+    kept must give every logged sample's position back to within a metre."""
+    path = run[0]
+    msgs = _messages(path)
+    for i in range(4):
+        samples = _samples(msgs, i)
+        t = np.array([s["time_s"] for s in samples])
+        tf = [json.loads(m.data)["transforms"] for _, c, m in msgs if c.topic == f"/scenarios/{i:04d}/tf"]
+        assert 2 <= len(tf) < len(samples) / 3           # far fewer than one per sample
+        t_tf = np.array([(x[0]["timestamp"]["sec"] * 1e9 + x[0]["timestamp"]["nsec"]) for x in tf])
+        t_tf = (t_tf - t_tf[0]) / 1e9 + t[0]
+        for j, who in enumerate(("own", "intr")):
+            assert tf[0][j]["child_frame_id"] == f"s{i:04d}/{'ownship' if j == 0 else 'intruder'}"
+            for axis in ("x", "y"):
+                key = {"x": f"{who}_x", "y": f"{who}_y"}[axis]
+                want = np.array([s[key] for s in samples])
+                got = np.interp(t, t_tf, [x[j]["translation"][axis] for x in tf])
+                assert np.max(np.abs(got - want)) < 1.0, (i, who, axis)

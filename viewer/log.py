@@ -1,8 +1,9 @@
 """Read an fe3lite trajectory log (MCAP) into per-scenario NumPy tracks.
 
 Reads the raw JSON channels only (``/run/scenarios``, ``/run/outcomes``,
-``/scenarios/NNNN/state``, ``/scenarios/NNNN/events``); the Foxglove channels in the same
-file are for Foxglove. Reads sequentially (no summary needed), so a file whose writer was
+``/scenarios/NNNN/track`` — the samples as columns, one message per stretch of flight —
+and ``/scenarios/NNNN/events``; also the one-message-per-sample ``/scenarios/NNNN/state`` of
+format version 1); the Foxglove channels in the same file are for Foxglove. Reads sequentially (no summary needed), so a file whose writer was
 killed (no summary, a cut-off last chunk) still yields everything up to its last complete
 chunk, and ``TrackLog.truncated`` says so. Anything that is not a readable log raises
 ``LogError`` with a one-line message naming the file and the problem.
@@ -134,6 +135,8 @@ def _kind(topic):
     if topic == "/run/outcomes":
         return "outcome"
     if topic.startswith(STATE_TOPIC_PREFIX):
+        if topic.endswith("/track"):
+            return "track"
         if topic.endswith("/state"):
             return "state"
         if topic.endswith("/events"):
@@ -206,7 +209,7 @@ def read_log(path) -> TrackLog:
 
     path = check_file(path)
     kinds, metadata, warnings = {}, {}, []
-    infos, outcomes, samples, events = {}, {}, {}, {}
+    infos, outcomes, samples, segments, events = {}, {}, {}, {}, {}
     complete, cut, count, bad_json = False, None, 0, 0
 
     def take(kind, payload):
@@ -222,6 +225,8 @@ def read_log(path) -> TrackLog:
             infos[sid] = msg
         elif kind == "outcome":
             outcomes[sid] = msg
+        elif kind == "track":
+            segments.setdefault(sid, []).append(msg)
         elif kind == "state":
             samples.setdefault(sid, []).append(msg)
         else:
@@ -284,7 +289,11 @@ def read_log(path) -> TrackLog:
         raise LogError(f"{path}: an fe3lite trajectory log with no scenarios in it")
     scenarios = {}
     for sid in sorted(infos):
-        scenarios[sid] = _track(sid, infos[sid], samples.get(sid, []), events.get(sid, []), outcomes.get(sid))
+        if sid in segments:
+            scenarios[sid] = _track_from_segments(sid, infos[sid], segments[sid], events.get(sid, []),
+                                                  outcomes.get(sid))
+        else:
+            scenarios[sid] = _track(sid, infos[sid], samples.get(sid, []), events.get(sid, []), outcomes.get(sid))
     return TrackLog(path, metadata, scenarios, truncated=not complete, warnings=warnings, messages=count)
 
 
@@ -297,3 +306,19 @@ def _track(sid, info, rows, evs, outcome) -> ScenarioTrack:
     interp = np.array([bool(m.get("interpolated", False)) for m in rows], dtype=bool)
     return ScenarioTrack(sid, info, cols, phase, action, interp, sorted(evs, key=lambda e: e.get("time_s", 0.0)),
                          outcome)
+
+
+def _track_from_segments(sid, info, segs, evs, outcome) -> ScenarioTrack:
+    segs = sorted(segs, key=lambda m: m.get("segment", 0))
+    cols = {k: np.array([np.nan if v is None else v for m in segs for v in m.get(k, ())], dtype=np.float64)
+            for k in FLOAT_FIELDS}
+    n = len(cols["time_s"])
+    phase = np.array([str(p) for m in segs for p in m.get("phase", ())], dtype=object)
+    action = np.array([int(a) for m in segs for a in m.get("action", ())], dtype=np.int64)
+    interp = np.array([bool(b) for m in segs for b in m.get("interpolated", ())], dtype=bool)
+    if any(len(v) != n for v in (*cols.values(), phase, action, interp)):
+        raise LogError(f"scenario {sid}: track segments have columns of different lengths")
+    order = np.argsort(cols["time_s"], kind="stable")
+    cols = {k: v[order] for k, v in cols.items()}
+    return ScenarioTrack(sid, info, cols, phase[order], action[order], interp[order],
+                         sorted(evs, key=lambda e: e.get("time_s", 0.0)), outcome)
