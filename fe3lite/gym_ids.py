@@ -3,8 +3,14 @@
 ``import fe3lite`` (or anything that imports it, such as ``rl.gym_env``) is enough for
 ``gymnasium.make("fe3lite/Pairwise-v0")``. The entry points are strings: Gymnasium imports the
 adapter (``rl/gym_env.py``) only when an environment is made, so the simulator package still
-never imports the agent side. Nothing is registered when Gymnasium is not installed.
+never imports the agent side. Gymnasium itself is not imported by ``import fe3lite`` (it costs
+about half a second, which command-line help should not pay): if it is not loaded yet, the id
+is registered the moment it is. Nothing is registered when Gymnasium is not installed.
 """
+
+import importlib.abc
+import importlib.util
+import sys
 
 ENV_ID = "fe3lite/Pairwise-v0"
 ENTRY_POINT = "rl.gym_env:Fe3liteGymEnv"
@@ -12,7 +18,7 @@ VECTOR_ENTRY_POINT = "rl.gym_env:Fe3liteVectorEnv"
 
 
 def register() -> bool:
-    """Register ``ENV_ID`` (idempotent); False when Gymnasium is not installed."""
+    """Register ``ENV_ID`` now (idempotent); False when Gymnasium is not installed."""
     try:
         import gymnasium
     except ImportError:
@@ -21,3 +27,32 @@ def register() -> bool:
         gymnasium.register(ENV_ID, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT,
                            nondeterministic=False)
     return True
+
+
+class _RegisterWhenImported(importlib.abc.MetaPathFinder):
+    """Finds nothing itself; when ``gymnasium`` is first imported, registers the id right after
+    the package has loaded."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name != "gymnasium":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        load = spec.loader.exec_module
+
+        def exec_module(module):
+            load(module)
+            register()
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+
+def register_on_import():
+    """Register now if Gymnasium is loaded, else as soon as it is."""
+    if "gymnasium" in sys.modules:
+        register()
+    elif not any(isinstance(f, _RegisterWhenImported) for f in sys.meta_path):
+        sys.meta_path.insert(0, _RegisterWhenImported())

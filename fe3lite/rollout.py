@@ -49,7 +49,8 @@ def run(sim, scenarios, policy, *, flyout: bool = True, on_event=None) -> Outcom
     on_event(kind, sim, rows): optional hook called with kind in {"reset", "step", "flyout",
     "end"} and the number of valid rows, after each simulator call (used by the trajectory log).
     With flyout=True the scenarios are flown to the destination after the episode, so that
-    whole-flight energy and post-resolution separation are measured.
+    whole-flight energy and post-resolution separation are measured; the fly-out goes step by
+    step (one "flyout" event per decision step) unless the hook has ``wants_flyout_steps = False``.
     """
     if isinstance(scenarios, ScenarioSet):
         table = scenarios.tensor(sim.device)
@@ -74,7 +75,7 @@ def run(sim, scenarios, policy, *, flyout: bool = True, on_event=None) -> Outcom
                 on_event("step", sim, rows)
         if flyout:
             ended = mask & (sim.flags[:, F.phase] == Phase.ENDED)
-            if on_event:    # step by step so that the hook sees every decision step
+            if on_event and getattr(on_event, "wants_flyout_steps", True):   # the hook sees every step
                 while bool(((sim.flags[:rows, F.phase] == Phase.FLYOUT) | (sim.flags[:rows, F.phase] == Phase.ENDED)).any()):
                     sim.flyout(ended, max_steps=1)
                     on_event("flyout", sim, rows)

@@ -6,6 +6,8 @@ A second call with the same (or "auto") arch is a no-op; asking for a different 
 Taichi is up raises, because re-initialising Taichi invalidates every compiled kernel.
 """
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass
 
@@ -51,12 +53,15 @@ def init(arch: str = "auto", *, cpu_threads: int | None = None, debug: bool = Fa
     # fast_math off: results must not depend on how LLVM vectorises a given batch size
     kwargs = dict(default_fp=ti.f32, default_ip=ti.i32, fast_math=False, debug=debug,
                   log_level=ti.WARN, offline_cache=True)
-    if want == "cuda":
-        ti.init(arch=ti.cuda, **kwargs)
-        device = torch.device("cuda", torch.cuda.current_device())
-    else:
-        ti.init(arch=ti.cpu, cpu_max_num_threads=threads, **kwargs)
-        device = torch.device("cpu")
+    quiet = os.environ.get("ENABLE_TAICHI_HEADER_PRINT", "0").lower() in ("false", "0", "f")
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        # ti.init prints "[Taichi] Starting on arch=..." unconditionally; quiet with the banner
+        if want == "cuda":
+            ti.init(arch=ti.cuda, **kwargs)
+            device = torch.device("cuda", torch.cuda.current_device())
+        else:
+            ti.init(arch=ti.cpu, cpu_max_num_threads=threads, **kwargs)
+            device = torch.device("cpu")
     _runtime = Runtime(backend=want, device=device, taichi_version=".".join(map(str, ti.__version__)),
                        cpu_threads=threads)
     return _runtime

@@ -10,8 +10,8 @@ import argparse
 import sys
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m fe3lite.serve", description=__doc__.split("\n\n")[0])
+def main(argv=None, prog="python -m fe3lite.serve") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     ap.add_argument("--fifo-dir", required=True, help="directory for the two FIFOs and server.info "
                     "(created if missing; a stale one left by a crashed run is recovered)")
     ap.add_argument("--arch", choices=("auto", "cpu", "cuda"), default="auto",

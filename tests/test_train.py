@@ -43,7 +43,7 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
 
 def test_train_and_evaluate_scripts_smoke(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "experiments" / "train.py"), "--preset", "tiny", "--name", "smoke",
-                        "--out", str(tmp_path), "--no-progress", "--set", "epochs=1", "--set", "learner=torchrl"],
+                        "--out", str(tmp_path), "--no-progress", "--set", "epochs=1", "--set", "learner=torchrl", "--json"],
                        capture_output=True, text=True, timeout=300, env={**_env(), "FE3LITE_ARCH": "cpu"})
     assert r.returncode == 0, r.stderr[-2000:]
     final = json.loads(r.stdout.strip().splitlines()[-1])
