@@ -141,9 +141,10 @@ def test_fast_reader_agrees_with_the_official_reader_in_every_file_layout(log_pa
         msgs = list(r.iter_messages(log_time_order=False))
         meta = [(m.name, m.metadata) for m in r.iter_metadata()]
     want = read_log(log_path)
-    states = [json.loads(m.data) for _, c, m in msgs if c.topic == "/scenarios/0002/state"]
-    assert len(want.scenarios[2]) == len(states)
-    assert np.array_equal(want.scenarios[2].columns["own_x"], [s["own_x"] for s in states])
+    segments = [json.loads(m.data) for _, c, m in msgs if c.topic == "/scenarios/0002/track"]
+    own_x = [x for s in segments for x in s["own_x"]]
+    assert len(segments) >= 1 and len(want.scenarios[2]) == len(own_x) == sum(s["samples"] for s in segments)
+    assert np.array_equal(want.scenarios[2].columns["own_x"], own_x)
     layouts = {"lz4": dict(compression=CompressionType.LZ4), "none": dict(compression=CompressionType.NONE),
                "unchunked": dict(use_chunking=False)}
     for name, kw in layouts.items():
