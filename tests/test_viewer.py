@@ -279,6 +279,50 @@ def _points_bytes(msg):
     return None if p is None else msg["_lengths"][p["__binary_index"]]
 
 
+class _Tab:
+    """A headless browser tab: a websocket client that announces its camera (viser counts a
+    client as connected from its first camera message) and collects what the server sends."""
+
+    def __init__(self, port):
+        import threading
+
+        import msgspec
+        import viser
+        from websockets.sync.client import connect
+
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                          open_timeout=10, close_timeout=1)
+        self.ws.send(msgspec.msgpack.encode({
+            "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, -3.0, 10.0],
+            "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
+            "look_at": [0.0, 0.0, 0.0], "up_direction": [0.0, 0.0, 1.0]}))
+        self.msgs, self._stop = [], False
+        self._lock = threading.Lock()
+        self._th = threading.Thread(target=self._read, daemon=True)
+        self._th.start()
+
+    def _read(self):
+        while not self._stop:
+            try:
+                frames = [self.ws.recv(timeout=0.2)]
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - closed
+                return
+            with self._lock:
+                self.msgs += _decode_frames(frames)
+
+    def take(self):
+        with self._lock:
+            out, self.msgs = self.msgs, []
+        return out
+
+    def close(self):
+        self._stop = True
+        self.ws.close()
+        self._th.join(5)
+
+
 def _listen_addresses(port):
     addrs = []
     for name in ("/proc/net/tcp", "/proc/net/tcp6"):
@@ -313,43 +357,47 @@ def test_server_answers_http_and_streams_the_scene(log_path):
             with pytest.raises(urllib.error.HTTPError) as e:
                 urllib.request.urlopen(base + p, timeout=10)
             assert e.value.code == 404
-        with connect(f"ws://127.0.0.1:{v.port}", subprotocols=[f"viser-v{viser.__version__}"],
-                     max_size=None, open_timeout=10, close_timeout=1) as ws:
+        tab = _Tab(v.port)
+        try:
             msgs = []
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 20
 
             def have_scene():
                 return (any("Time [s]" in str(m) for m in msgs)
                         and any(m.get("name") == "/ownship/track" and _points_bytes(m) for m in msgs))
 
             while time.monotonic() < deadline and not have_scene():
-                try:
-                    msgs += _decode_frames([ws.recv(timeout=0.5)])
-                except TimeoutError:
-                    pass
+                msgs += tab.take()
+                time.sleep(0.2)
             names = {m.get("name") for m in msgs if m.get("type") == "LineSegmentsMessage"}
-            assert {"/ownship/track", "/ownship/connected", "/intruder/track", "/ownship/nmac_circle",
-                    "/routes", "/conflict_point"} <= names
+            assert {"/ownship/track", "/ownship/connected", "/intruder/track", "/intruder/protected_zone",
+                    "/closest_approach", "/routes", "/conflict_point"} <= names
             md = " ".join(str(m) for m in msgs if "Gui" in str(m.get("type")))
             assert "#0000 nmac" in md and "#0001 resolved" in md and "Time [s]" in md
-            tr = v.current
-            seg, conn = sc.split_track(tr.t, sc.to_scene(tr.own), tr.connected, v.g_time.value)
+            assert "0.5 km cells" in md                        # the grid's scale is stated
+            assert sum("GuiUplot" in str(m.get("type")) for m in msgs) >= 4
+            s = v.session()
+            tr = s.current
+            # it opens when the agent connected, not at the end of the flight
+            assert s.g_time.value == math.floor(tr.t[tr.connected][0]) < s.g_time.max
+            seg, conn = sc.split_track(tr.t, sc.to_scene(tr.own), tr.connected, s.g_time.value)
+            time.sleep(0.5)
+            msgs += tab.take()
             sent = [_points_bytes(m) for m in msgs if m.get("name") == "/ownship/track" and _points_bytes(m)]
             assert sent[-1] == seg.nbytes            # the whole track flown so far, as one object
             # moving the slider sends a shorter ownship track
-            v.g_time.value = 20.0
+            s.g_time.value = 20.0
             more = []
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
-                try:
-                    more += _decode_frames([ws.recv(timeout=0.5)])
-                except TimeoutError:
-                    break
-                if any(m.get("name") == "/ownship/track" and _points_bytes(m) for m in more):
-                    break
+            while time.monotonic() < deadline and not any(
+                    m.get("name") == "/ownship/track" and _points_bytes(m) for m in more):
+                more += tab.take()
+                time.sleep(0.1)
             upd = [_points_bytes(m) for m in more if m.get("name") == "/ownship/track" and _points_bytes(m)]
             seg20, _ = sc.split_track(tr.t, sc.to_scene(tr.own), tr.connected, 20.0)
             assert upd and upd[-1] == seg20.nbytes < sent[-1]
+        finally:
+            tab.close()
     finally:
         v.stop()
 
@@ -375,7 +423,9 @@ def test_follow_mode_picks_up_a_growing_file(log_path, tmp_path):
             break
     assert cut is not None
     v = Viewer(read_log(live), port=0, follow=True)
+    tab = _Tab(v.port)
     try:
+        s = v.session()
         first = len(v.log.scenarios)
         assert v.log.truncated and first < 4
         shutil.copyfile(log_path, live)
@@ -383,32 +433,54 @@ def test_follow_mode_picks_up_a_growing_file(log_path, tmp_path):
         while time.monotonic() < deadline and len(v.log.scenarios) < 4:
             time.sleep(0.2)
         assert len(v.log.scenarios) == 4 and not v.log.truncated
-        assert len(v.g_scenario.options) == 4
-        assert v.g_time.value == v.g_time.max        # live mode shows the newest samples
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and len(s.g_scenario.options) < 4:
+            time.sleep(0.1)
+        assert len(s.g_scenario.options) == 4
+        assert s.g_time.value == s.g_time.max        # live mode shows the newest samples
     finally:
+        tab.close()
         v.stop()
 
 
-def test_play_advances_the_time_slider(log_path):
+def test_play_advances_the_time_slider_and_tabs_keep_their_own_state(log_path):
     from viewer.app import Viewer
 
     v = Viewer(read_log(log_path), port=0)
+    tab1 = _Tab(v.port)
     try:
-        v.g_speed.value = "50x"
-        v.g_time.value = 0.0
-        v.g_play.value = True
+        a = v.session()
+        a.g_speed.value = "50x"
+        a.g_time.value = 0.0
+        a.g_overview.value = True
+        a.g_play.value = True
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and v.g_time.value < 20.0:
+        while time.monotonic() < deadline and a.g_time.value < 20.0:
             time.sleep(0.1)
-        assert v.g_time.value >= 20.0
-        v.g_play.value = False
-        t = v.g_time.value
+        assert a.g_time.value >= 20.0
+        a.g_play.value = False
+        t = a.g_time.value
         time.sleep(0.4)
-        assert v.g_time.value == t and not math.isnan(t)
+        assert a.g_time.value == t and not math.isnan(t)
         # picking another scenario redraws it and fits the slider to its flight
-        label = next(k for k, i in v._labels.items() if i == 2)
-        v.g_scenario.value = label
-        assert v.current.index == 2 and v.g_time.max == math.ceil(v.current.t[-1])
-        assert json.dumps(v.g_status.content)
+        label = next(k for k, i in a._labels.items() if i == 2)
+        a.g_scenario.value = label
+        assert a.current.index == 2 and a.g_time.max == math.ceil(a.current.t[-1])
+        assert json.dumps(a.g_status.content)
+        # a second tab starts fresh: first scenario, at its connection, overview off
+        tab2 = _Tab(v.port)
+        try:
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and len(v.sessions) < 2:
+                time.sleep(0.1)
+            b = v.session()
+            assert b is not a and len(v.sessions) == 2
+            assert b.current.index == 0 and not b.g_overview.value and not b.playing
+            assert b.g_time.value == math.floor(b.current.t[b.current.connected][0])
+            b.g_time.value = 5.0
+            assert a.current.index == 2 and a.g_time.value != 5.0 and a.g_overview.value
+        finally:
+            tab2.close()
     finally:
+        tab1.close()
         v.stop()

@@ -146,10 +146,27 @@ def test_chromium_renders_the_viewer_and_follows_the_slider(tmp_path_factory):
         cdp.call("Page.enable")
         # the canvas renders: ownship blue and intruder orange tracks appear in the 3-D view
         png, full = _wait_for(cdp, lambda im: _blue(im) > 800 and _orange(im) > 800, "the blue and orange tracks")
+        session = viewer.session()
         cdp.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
         time.sleep(1.0)
         png, full = cdp.screenshot()
-        assert cdp.evaluate("document.querySelectorAll('canvas').length") >= 1
+        # the 3-D canvas and the four uPlot time-series plots
+        assert cdp.evaluate("document.querySelectorAll('canvas').length") >= 5
+        text = cdp.evaluate("document.body.innerText") or ""
+        for want in ("range [m]", "heading offset [deg]", "time to conflict [s]", "ownship energy [kJ]",
+                     "0.5 km cells", "closest", "protected zone"):
+            assert want in text, want
+        # it opens when the agent connected
+        tr = session.current
+        assert session.g_time.value == np.floor(tr.t[tr.connected][0])
+        # the whole flight (set from the server), then back to the start from the browser
+        at_connection = _blue(full)
+        session.g_time.value = session.g_time.max
+        png, full = _wait_for(cdp, lambda im: _blue(im) > 1.5 * at_connection, "the whole flight")
+        time.sleep(1.0)
+        png, full = cdp.screenshot()
+        with open(os.path.join(ARTIFACTS, "viewer_browser_end.png"), "wb") as f:
+            f.write(png)
         with open(os.path.join(ARTIFACTS, "viewer_browser.png"), "wb") as f:
             f.write(png)
         area = full[:, :CANVAS_W]
@@ -162,9 +179,9 @@ def test_chromium_renders_the_viewer_and_follows_the_slider(tmp_path_factory):
             cdp.call("Input.dispatchKeyEvent", type=kind, key="Home", code="Home", windowsVirtualKeyCode=36,
                      nativeVirtualKeyCode=36)
         deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and viewer.g_time.value != 0.0:
+        while time.monotonic() < deadline and session.g_time.value != 0.0:
             time.sleep(0.1)
-        assert viewer.g_time.value == 0.0, "the slider move did not reach the server"
+        assert session.g_time.value == 0.0, "the slider move did not reach the server"
         own_full, intr_full = _blue(full), _orange(full)
         _wait_for(cdp, lambda im: _blue(im) < 0.6 * own_full and _orange(im) < 0.9 * intr_full,
                   "the tracks shrink to the start")

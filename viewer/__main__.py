@@ -24,7 +24,8 @@ def _parser(prog="python -m viewer"):
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
     p.add_argument("--scenario", type=int, default=None, help="scenario index to show first / to plot")
-    p.add_argument("--time", type=float, default=None, help="initial slider time, s (default: the end)")
+    p.add_argument("--time", type=float, default=None,
+                   help="initial slider time, s (default: when the agent connected)")
     p.add_argument("--follow", action="store_true",
                    help="live mode: wait for the file, re-read it as it grows and show the newest samples")
     p.add_argument("--png", metavar="OUT.png", help="write a static plot of one scenario and exit")
