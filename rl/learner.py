@@ -28,17 +28,37 @@ def make_actor(qnet: nn.Module, action_spec):
 
 
 class _LossStats:
-    """Mean TD loss since the last ``take_stats()``, accumulated on the device (one sync per read)."""
+    """Update statistics since the last ``take_stats()``, accumulated on the device (one sync per
+    read): mean TD loss over every update; mean and largest |TD error| and the batch mean of
+    max_a Q(s, a) over every ``STATS_EVERY``-th update (a sample, to keep the update cheap)."""
+
+    STATS_EVERY = 8
 
     def _init_stats(self, device):
         self.loss_sum = torch.zeros((), device=device)
+        self._td_stats = torch.zeros(3, device=device)      # sum of mean |td|, max |td|, sum of mean max-Q
         self.count = 0
+        self.sampled = 0
+
+    def _record(self, td, q):
+        """td: (b, 1) TD errors of one update; q: (b, n_actions) online Q-values of s."""
+        if self.count % self.STATS_EVERY:
+            return
+        self.sampled += 1
+        with torch.no_grad():
+            a = td.detach().abs()
+            st = self._td_stats
+            st[0] += a.mean()
+            torch.maximum(st[1], a.max(), out=st[1])
+            st[2] += q.detach().max(dim=-1).values.mean()
 
     def take_stats(self):
-        mean = (self.loss_sum / max(self.count, 1)).item()
+        n, m = max(self.count, 1), max(self.sampled, 1)
+        vals = torch.cat([(self.loss_sum / n).reshape(1), self._td_stats]).tolist()
         self.loss_sum.zero_()
-        self.count = 0
-        return {"td_loss": mean}
+        self._td_stats.zero_()
+        self.count = self.sampled = 0
+        return {"td_loss": vals[0], "td_abs_mean": vals[1] / m, "td_abs_max": vals[2], "q_max_mean": vals[3] / m}
 
 
 class TorchRLLearner(_LossStats):
@@ -61,6 +81,13 @@ class TorchRLLearner(_LossStats):
         out["loss"].backward()
         self.optim.step()
         self.loss_sum += out["loss"].detach()
+        if self.count % self.STATS_EVERY == 0:
+            # DQNLoss leaves the squared TD error in the batch as its priority; Q(s, .) needs a forward
+            td2 = batch.get(self.loss.tensor_keys.priority, None)
+            if td2 is not None:
+                with torch.no_grad():
+                    q = self.loss.value_network(batch.select("observation").clone())["action_value"]
+                self._record(td2.reshape(-1, 1).sqrt(), q)
         self.count += 1
 
     def update(self, n: int):
@@ -190,6 +217,7 @@ class FusedLearner(_LossStats):
         a = action.unsqueeze(-1)
         q_sa = q.gather(-1, a)
         td = q_sa - y
+        self._last_td_q = (td, q)
         loss = (td * td).mean()
         g = torch.zeros_like(q).scatter_(-1, a, td * (2.0 / td.shape[0]))
         grads = [None] * len(p)
@@ -232,6 +260,7 @@ class FusedLearner(_LossStats):
     def _apply(self, loss, grads):
         self._adam_step(grads)
         self.loss_sum += loss
+        self._record(*self._last_td_q)
         self.count += 1
 
     def update(self, n: int):

@@ -28,7 +28,7 @@ from torchrl.modules import EGreedyModule
 import fe3lite
 from fe3lite import metrics, rollout
 from fe3lite.config import ConfigError
-from fe3lite.layout import S
+from fe3lite.layout import Phase, S
 from fe3lite.atomic import write_json, write_text
 
 from .config import TrainConfig
@@ -117,6 +117,8 @@ class Trainer:
             write_json(self.out / "config.json", cfg.to_dict())
         from torch.utils.tensorboard import SummaryWriter
         self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.epoch + 1 if resume else None)
+        # the same scalars against environment steps (collected transitions): run "tb/by_env_step"
+        self.tb_steps = SummaryWriter(str(self.out / "tb" / "by_env_step"))
 
     # ------------------------------------------------------------------ one epoch -
     def collect_epoch(self):
@@ -128,6 +130,7 @@ class Trainer:
         self.collector.reset()
         steps = 0
         t_env = t_learn = 0.0
+        self.epoch_return = torch.zeros(env.n_scenarios, device=self.device)   # undiscounted, per episode
         t0 = time.perf_counter()
         for data in self.collector:
             t1 = time.perf_counter()
@@ -136,6 +139,8 @@ class Trainer:
             batch = data.select(*REPLAY_KEYS)[data["next", "valid"]]
             n = batch.numel()
             if n:
+                self.epoch_return.index_add_(0, batch["scenario"].reshape(-1).clamp(min=0),
+                                             batch["next", "reward"].reshape(-1).to(self.epoch_return.dtype))
                 self.replay.extend(batch)
                 self.transitions += n
                 self.egreedy.eps.fill_(epsilon_at(cfg, self.transitions))
@@ -175,6 +180,9 @@ class Trainer:
             row.update({f"train/{k}": train_m[k] for k in SET_METRICS})
             row.update({f"eval/{k}": val_m[k] for k in SET_METRICS + EVAL_EXTRA if k in val_m})
             row.update({f"losses/{k}": v for k, v in self.learner.take_stats().items()})
+            connected = torch.as_tensor(outcome_arrays(self.env.epoch_results())["phase"] != Phase.NO_CONFLICT)
+            row["train/episodic_return_mean"] = float(self.epoch_return.cpu()[connected].mean()) if connected.any() \
+                else float("nan")
             row.update({
                 "train/epsilon": float(self.egreedy.eps), "train/transitions": self.transitions,
                 "train/updates": self.updates, "train/time_steps": steps,
@@ -187,7 +195,9 @@ class Trainer:
             for k, v in row.items():
                 if k != "epoch" and isinstance(v, (int, float)) and math.isfinite(v):
                     self.tb.add_scalar(k, v, self.epoch)
+                    self.tb_steps.add_scalar(k, v, self.transitions)
             self.tb.flush()
+            self.tb_steps.flush()
             self._write_metrics()
             self._save()
             bar.update(1)
@@ -195,8 +205,27 @@ class Trainer:
                             eps=f"{float(self.egreedy.eps):.2f}")
         bar.close()
         final = self.finish()
+        self._hparams(final)
         self.tb.close()
+        self.tb_steps.close()
         return final
+
+    def _hparams(self, final):
+        """TensorBoard's HPARAMS tab: the run's scalar config fields next to its final metrics."""
+        flat = {}
+        for k, v in self.cfg.to_dict().items():
+            if isinstance(v, dict):
+                for k2, v2 in v.items():
+                    if isinstance(v2, dict):
+                        flat.update({f"sim.{k2}.{k3}": v3 for k3, v3 in v2.items()})
+                    else:
+                        flat[f"sim.{k2}"] = v2
+            else:
+                flat[k] = v
+        hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in flat.items()}
+        res = {f"final/{k}": float(v) for k, v in final.items()
+               if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+        self.tb.add_hparams(hp, res, run_name="hparams")
 
     def finish(self):
         """Final validation (with fly-out), figures and final.json."""
@@ -223,7 +252,7 @@ class Trainer:
         write_json(self.out / "final.json", final)
         tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
         np.savez(self.out / "tracks_val0.npz", **tracks)
-        plots.training_figures(self.history, self.out / "figures")
+        plots.training_figures(self.history, self.out / "figures", self.cfg.sim.nmac_radius_m)
         plots.track_figure(tracks, self.out / "figures" / "fig9_tracks.png",
                            title=f"validation scenario 0, epoch {self.epoch}")
         return final
