@@ -62,6 +62,9 @@ def _call(main, argv, prog):
         accepts_prog = False
     if accepts_prog:
         return main(argv, prog=prog)
+    module = sys.modules.get(getattr(main, "__module__", ""))
+    if module is not None and isinstance(getattr(module, "PROG", None), str):
+        module.PROG = prog          # a module that names its program in PROG (viewer)
     old = sys.argv[0]
     sys.argv[0] = prog              # argparse's default prog
     try:

@@ -17,8 +17,11 @@ import time
 from .log import LogError, read_log
 
 
-def _parser(prog="python -m viewer"):
-    p = argparse.ArgumentParser(prog=prog, description="fe3lite trajectory-log viewer (viser)")
+PROG = "python -m viewer"      # the usage line's program name (``fe3lite view`` sets its own)
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog=PROG, description="fe3lite trajectory-log viewer (viser)")
     p.add_argument("file", help="an MCAP trajectory log, e.g. runs/<name>/eval.mcap")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
@@ -34,8 +37,8 @@ def _parser(prog="python -m viewer"):
     return p
 
 
-def main(argv=None, prog="python -m viewer") -> int:
-    args = _parser(prog).parse_args(argv)
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     try:
         if args.png or args.list:
             log = read_log(args.file)
