@@ -77,17 +77,18 @@ class TorchRLLearner(_LossStats):
 
     def update_on(self, batch):
         out = self.loss(batch)
-        self.optim.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        self.optim.step()
-        self.loss_sum += out["loss"].detach()
         if self.count % self.STATS_EVERY == 0:
-            # DQNLoss leaves the squared TD error in the batch as its priority; Q(s, .) needs a forward
+            # DQNLoss leaves the squared TD error in the batch as its priority; Q(s, .) of the
+            # parameters the loss saw (before the step) needs one more forward pass
             td2 = batch.get(self.loss.tensor_keys.priority, None)
             if td2 is not None:
                 with torch.no_grad():
                     q = self.loss.value_network(batch.select("observation").clone())["action_value"]
                 self._record(td2.reshape(-1, 1).sqrt(), q)
+        self.optim.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        self.optim.step()
+        self.loss_sum += out["loss"].detach()
         self.count += 1
 
     def update(self, n: int):

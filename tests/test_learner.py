@@ -117,3 +117,25 @@ def test_epsilon_schedule_is_linear_in_transitions():
     assert torch.all(eg(td)["action"] == 7)
     eg.eps.fill_(1.0)
     assert (eg(TensorDict({"action": torch.full((500,), 7)}, [500]))["action"] != 7).float().mean() > 0.9
+
+
+def test_update_statistics_agree_between_learners_and_with_a_hand_calculation():
+    """|TD error| and max-Q statistics: the same numbers from both learners on the same batch,
+    and what they should be by hand (first update of the window is the sampled one)."""
+    q1, q2, plain, fused, _ = _pair()
+    b = _batch(64, 5)
+    obs, act, rew, nobs, term = _flat(b)
+    with torch.no_grad():
+        q = q2(obs)
+        a_star = q2(nobs).argmax(-1, keepdim=True)
+        y = rew + 0.99 * (1 - term) * q2(nobs).gather(-1, a_star)      # target net == online net at start
+        td = (q.gather(-1, act[:, None]) - y).abs()
+    plain.update_on(b.clone())
+    fused.update_on(obs, act, rew, nobs, term)
+    sp, sf = plain.take_stats(), fused.take_stats()
+    for s in (sp, sf):
+        assert s["td_abs_mean"] == pytest.approx(float(td.mean()), rel=1e-4)
+        assert s["td_abs_max"] == pytest.approx(float(td.max()), rel=1e-4)
+        assert s["q_max_mean"] == pytest.approx(float(q.max(-1).values.mean()), rel=1e-4)
+    assert sp["td_loss"] == pytest.approx(sf["td_loss"], rel=1e-5)
+    assert fused.take_stats()["td_abs_max"] == 0.0          # the window restarts after a read
