@@ -384,7 +384,12 @@ def test_server_answers_http_and_streams_the_scene(log_path):
             time.sleep(0.5)
             msgs += tab.take()
             sent = [_points_bytes(m) for m in msgs if m.get("name") == "/ownship/track" and _points_bytes(m)]
-            assert sent[-1] == seg.nbytes            # the whole track flown so far, as one object
+            # the whole track as one object of a fixed size (every sample's segment), the part not
+            # yet flown collapsed onto the current position
+            cap = (len(tr) + 1) * 2 * 3 * 4
+            assert sent[-1] == cap
+            pts = np.asarray(s.h_own.points)
+            assert np.allclose(pts[:len(seg)], seg) and np.allclose(pts[len(seg):], seg[-1, 1])
             # moving the slider sends a shorter ownship track
             s.g_time.value = 20.0
             more = []
@@ -395,7 +400,8 @@ def test_server_answers_http_and_streams_the_scene(log_path):
                 time.sleep(0.1)
             upd = [_points_bytes(m) for m in more if m.get("name") == "/ownship/track" and _points_bytes(m)]
             seg20, _ = sc.split_track(tr.t, sc.to_scene(tr.own), tr.connected, 20.0)
-            assert upd and upd[-1] == seg20.nbytes < sent[-1]
+            assert upd and upd[-1] == cap and len(seg20) < len(seg)
+            assert np.allclose(np.asarray(s.h_own.points)[:len(seg20)], seg20)
         finally:
             tab.close()
     finally:
