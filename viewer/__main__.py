@@ -19,15 +19,19 @@ import time
 from .log import LogError, read_log
 
 
+PROG = "python -m viewer"      # the usage line's program name (``fe3lite view`` sets its own)
+
+
 def _parser():
-    p = argparse.ArgumentParser(prog="python -m viewer", description="fe3lite trajectory-log viewer (viser)")
+    p = argparse.ArgumentParser(prog=PROG, description="fe3lite trajectory-log viewer (viser)")
     p.add_argument("file", help="an MCAP trajectory log, e.g. runs/<name>/eval.mcap")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
     p.add_argument("--port", type=int, default=8080,
                    help="port (default 8080; refused if taken; 0 picks a free one)")
     p.add_argument("--scenario", type=int, default=None, help="scenario index to show first / to plot")
-    p.add_argument("--time", type=float, default=None, help="initial slider time, s (default: the end)")
+    p.add_argument("--time", type=float, default=None,
+                   help="initial slider time, s (default: when the agent connected)")
     p.add_argument("--follow", action="store_true",
                    help="live mode: wait for the file, re-read it as it grows and show the newest samples")
     p.add_argument("--png", metavar="OUT.png", help="write a static plot of one scenario and exit")
