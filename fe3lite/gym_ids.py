@@ -31,19 +31,28 @@ def register() -> bool:
 
 class _RegisterWhenImported(importlib.abc.MetaPathFinder):
     """Finds nothing itself; when ``gymnasium`` is first imported, registers the id right after
-    the package has loaded."""
+    the package has loaded. A bare ``importlib.util.find_spec("gymnasium")`` (libraries probe for
+    it that way) loads nothing, so the finder stays in place until the package really loads."""
+
+    def __init__(self):
+        self._looking = False
 
     def find_spec(self, name, path=None, target=None):
-        if name != "gymnasium":
+        if name != "gymnasium" or self._looking:
             return None
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(name)
+        self._looking = True
+        try:
+            spec = importlib.util.find_spec(name)
+        finally:
+            self._looking = False
         if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
             return spec
         load = spec.loader.exec_module
 
         def exec_module(module):
             load(module)
+            if self in sys.meta_path:
+                sys.meta_path.remove(self)
             register()
 
         spec.loader.exec_module = exec_module

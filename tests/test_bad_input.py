@@ -115,7 +115,7 @@ def test_nan_weights_are_refused(evaluate_py, tmp_path, capsys):
     with pytest.raises(CheckpointError, match=r"weight 0.weight holds NaN or inf"):
         load_qnet(ck)
     assert evaluate_py.main([ck, "--count", "2", "--no-log", "--out", str(tmp_path / "e.json")]) == 2
-    _one_line_error(capsys, "evaluate.py", "holds NaN or inf")
+    _one_line_error(capsys, "fe3lite evaluate", "holds NaN or inf")
     assert not (tmp_path / "e.json").exists()
 
 
@@ -132,7 +132,7 @@ def test_resuming_from_a_weights_only_checkpoint_is_refused(train_py, tmp_path, 
     _straight_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt", run_config=cfg.to_dict())
     rc = train_py.main(["--preset", "tiny", "--name", "r", "--out", str(tmp_path), "--resume", "--no-progress"])
     assert rc == 2
-    _one_line_error(capsys, "train.py", "last.pt: cannot resume from it: it lacks ['progress', 'learner'")
+    _one_line_error(capsys, "fe3lite train", "last.pt: cannot resume from it: it lacks ['progress', 'learner'")
 
 
 # ------------------------------------------------------------------ action table ---
@@ -195,7 +195,7 @@ def test_run_names_outside_the_runs_folder_are_refused(train_py, tmp_path, capsy
     with pytest.raises(ConfigError, match=r"TrainConfig.name=.* is invalid: must be a relative path"):
         preset("tiny", name=name)
     assert train_py.main(["--preset", "tiny", "--name", name, "--out", str(tmp_path / "runs")]) == 2
-    _one_line_error(capsys, "train.py", "TrainConfig.name=")
+    _one_line_error(capsys, "fe3lite train", "TrainConfig.name=")
     assert not (tmp_path / "x").exists() and sorted(os.listdir(tmp_path)) == []
 
 
@@ -203,16 +203,16 @@ def test_an_unusable_out_is_refused_before_any_work(train_py, evaluate_py, tmp_p
     f = tmp_path / "file"
     f.write_text("x")
     assert train_py.main(["--preset", "tiny", "--out", str(f), "--no-progress"]) == 2
-    _one_line_error(capsys, "train.py", f"--out {f}/tiny-seed0: cannot write there")
+    _one_line_error(capsys, "fe3lite train", f"--out {f}/tiny-seed0: cannot write there")
     assert train_py.main(["--preset", "tiny", "--out", str(tmp_path), "--name", "file", "--no-progress"]) == 2
-    _one_line_error(capsys, "train.py", f"--out {f}: exists and is not a directory")
+    _one_line_error(capsys, "fe3lite train", f"--out {f}: exists and is not a directory")
     ck = _straight_checkpoint(tmp_path / "s.pt")
     assert evaluate_py.main([ck, "--count", "2", "--out", str(f / "eval.json")]) == 2
-    _one_line_error(capsys, "evaluate.py", "exists and is not a directory")
+    _one_line_error(capsys, "fe3lite evaluate", "exists and is not a directory")
     assert evaluate_py.main([ck, "--count", "2", "--out", str(tmp_path)]) == 2
-    _one_line_error(capsys, "evaluate.py", f"--out {tmp_path}: is a directory")
+    _one_line_error(capsys, "fe3lite evaluate", f"--out {tmp_path}: is a directory")
     assert evaluate_py.main([ck, "--count", "2", "--out", str(tmp_path / "e.json"), "--log", str(f / "x.mcap")]) == 2
-    _one_line_error(capsys, "evaluate.py", "--log ")
+    _one_line_error(capsys, "fe3lite evaluate", "--log ")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
@@ -222,7 +222,7 @@ def test_a_read_only_out_is_refused(train_py, tmp_path, capsys):
     ro.chmod(0o500)
     try:
         assert train_py.main(["--preset", "tiny", "--out", str(ro), "--no-progress"]) == 2
-        _one_line_error(capsys, "train.py", "cannot write there")
+        _one_line_error(capsys, "fe3lite train", "cannot write there")
     finally:
         ro.chmod(0o700)
 
@@ -235,7 +235,7 @@ def test_a_read_only_out_is_refused(train_py, tmp_path, capsys):
 def test_evaluate_flags_out_of_range_are_refused(evaluate_py, tmp_path, capsys, flags, message):
     ck = _straight_checkpoint(tmp_path / "s.pt")
     assert evaluate_py.main([ck, *flags, "--out", str(tmp_path / "e.json")]) == 2
-    _one_line_error(capsys, "evaluate.py", message)
+    _one_line_error(capsys, "fe3lite evaluate", message)
 
 
 def test_viewer_png_to_an_unusable_path_is_refused(tmp_path, capsys):

@@ -365,3 +365,15 @@ def test_docs_cleanrl_style_loop_runs():
     # NEXT_STEP: the reset step after each episode end (but the ends of the last step) stores nothing
     reset_steps = len(ns["returns"]) - int(ns["autoreset"].sum())
     assert ns["size"] == 150 * envs.num_envs - reset_steps
+
+
+def test_the_id_is_registered_when_gymnasium_was_only_probed_before_import():
+    """Libraries probe with ``importlib.util.find_spec("gymnasium")`` (TorchRL does) before anything
+    imports it; the registration made by ``import fe3lite`` must survive that probe."""
+    import subprocess
+    import sys
+
+    code = ("import importlib.util, fe3lite; assert importlib.util.find_spec('gymnasium'); import gymnasium; "
+            "print('fe3lite/Pairwise-v0' in gymnasium.registry)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "True", out.stderr
