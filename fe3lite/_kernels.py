@@ -478,6 +478,7 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
             va = state[i, S.own_airspeed]
             cmd = wind_heading(rotate(u, oc, osn), w, va)
             d0 = state[i, S.dist_to_dest_m]
+            _vg0, t_togo0 = direct_leg(state, i)
             energy, nmac, min_r2 = advance(prm, state, flags, i, False, cmd, True)
             d1 = state[i, S.dist_to_dest_m]
             steps = flags[i, F.steps] + 1
@@ -505,9 +506,11 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                 truncated = 1
             e_unit = prm[P.energy_unit]
             reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
+            _vg, t_direct = direct_leg(state, i)
+            if prm[P.w_energy_to_go] != 0.0:      # energy-to-go potential: the step terms telescope
+                reward += prm[P.w_energy_to_go] * state[i, S.own_power_w] * (t_direct - t_togo0) / e_unit
             extra = 0.0
             if terminated != 0 or truncated != 0:
-                _vg, t_direct = direct_leg(state, i)
                 extra = state[i, S.own_energy_j] + state[i, S.own_power_w] * t_direct - state[i, S.route_energy_j]
                 flags[i, F.phase] = Phase.ENDED
                 state[i, S.end_time_s] = state[i, S.time_s]

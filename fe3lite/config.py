@@ -74,31 +74,73 @@ class PowerConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward of SPEC 4.4 (memorandum Eq. 6, 7, Table 3).
+    """The reward (docs/spec.md §4.4; every named reward and its derivation: docs/rewards.md).
 
-    Step: ``w_energy * dE_s/energy_unit_j + w_progress * dd_OD/distance_unit_m``.
+    Step: ``w_energy * dE_s/energy_unit_j + w_progress * dd_OD/distance_unit_m
+    + w_energy_to_go * d(E_to_go)/energy_unit_j``, where ``E_to_go`` is the energy of the straight
+    direct leg from where the ownship is (cruise power x time to the destination).
     Terminal: ``terminal_base + w_late * [t_c < late_threshold_s] + w_extra_energy * dE_t/energy_unit_j
     + w_nmac * [NMAC]``.
+
+    ``name`` labels the weights: ``RewardConfig.named(NAME)`` (or ``--set sim.reward=NAME``) fills
+    every weight from ``REWARDS[NAME]``. The default is ``energy``: the step terms telescope to
+    ``-dE_t / energy_unit_j`` over an episode and an NMAC costs more than any manoeuvre, so the
+    best policy is the safe manoeuvre of least whole-flight energy.
     """
 
-    w_energy: float = -0.002
-    w_progress: float = 0.001
-    terminal_base: float = 0.75
-    w_late: float = -0.5
+    name: str = "energy"
+    w_energy: float = -1.0
+    w_progress: float = 0.0
+    terminal_base: float = 0.0
+    w_late: float = 0.0
     late_threshold_s: float = 60.0
-    w_extra_energy: float = -0.001
-    w_nmac: float = 0.0
-    energy_unit_j: float = units.J_PER_KJ
+    w_extra_energy: float = 0.0
+    w_nmac: float = -50.0
+    energy_unit_j: float = 100.0
     distance_unit_m: float = 1.0
+    w_energy_to_go: float = -1.0
 
     def __post_init__(self):
-        _finite(self, "w_energy", "w_progress", "terminal_base", "w_late", "w_extra_energy", "w_nmac")
+        _check(isinstance(self.name, str) and (self.name in REWARDS or self.name == "custom"), "RewardConfig.name",
+               self.name, f"one of {sorted(REWARDS)} or 'custom'")
+        _finite(self, "w_energy", "w_progress", "terminal_base", "w_late", "w_extra_energy", "w_nmac",
+                "w_energy_to_go")
         _finite_positive(self, "late_threshold_s", "energy_unit_j", "distance_unit_m")
+
+    @classmethod
+    def named(cls, name: str, **overrides) -> "RewardConfig":
+        """The named reward's weights (``REWARDS``), with optional field overrides."""
+        if name not in REWARDS:
+            raise ConfigError(f"reward {name!r} is unknown; available: {sorted(REWARDS)}")
+        return cls(**{**REWARDS[name], "name": name, **overrides})
+
+    def matches_name(self) -> bool:
+        """True when every weight is the named reward's (False once a weight is overridden)."""
+        if self.name not in REWARDS:
+            return False
+        return dataclasses.asdict(self) == dataclasses.asdict(RewardConfig.named(self.name))
+
+
+# The named rewards (docs/rewards.md). Each entry lists every weight.
+_PAPER = dict(w_energy=-0.002, w_progress=0.001, terminal_base=0.75, w_late=-0.5, late_threshold_s=60.0,
+              w_extra_energy=-0.001, w_nmac=0.0, energy_unit_j=units.J_PER_KJ, distance_unit_m=1.0,
+              w_energy_to_go=0.0)
+REWARDS = {
+    # memorandum Eq. 6, 7 and Table 3 exactly: energy in kJ, distance in m, no NMAC penalty
+    "paper": _PAPER,
+    # the memorandum's weights with the progress term in km and an NMAC penalty of -1
+    "paper-km": {**_PAPER, "w_nmac": -1.0, "distance_unit_m": 1000.0},
+    # exact energy accounting: -(dE_s + d(E_to_go)) / 100 J per step, -50 for an NMAC
+    "energy": dict(w_energy=-1.0, w_progress=0.0, terminal_base=0.0, w_late=0.0, late_threshold_s=60.0,
+                   w_extra_energy=0.0, w_nmac=-50.0, energy_unit_j=100.0, distance_unit_m=1.0,
+                   w_energy_to_go=-1.0),
+}
 
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Simulator configuration (SPEC 2-4). Defaults reproduce the memorandum."""
+    """Simulator configuration (docs/spec.md §2-4). Defaults reproduce the memorandum except the
+    reward: the default is the ``energy`` reward, ``RewardConfig.named("paper")`` the memorandum's."""
 
     decision_dt_s: float = 1.0
     substep_dt_s: float = 0.1
@@ -163,6 +205,9 @@ def from_dict(cls, data: dict):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(fields)}")
+    if cls is RewardConfig and "name" not in data:
+        # written before rewards had names: weights as given, and no energy-to-go term
+        data = {"name": "custom", "w_energy_to_go": 0.0, **data}
     kwargs = {}
     for k, v in data.items():
         sub = {"power": PowerConfig, "reward": RewardConfig}.get(k) if cls is SimConfig else None

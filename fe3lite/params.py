@@ -23,7 +23,7 @@ PARAMS = Layout([
         "eta_e",
         # reward
         "w_energy", "w_progress", "terminal_base", "w_late", "late_threshold", "w_extra_energy",
-        "w_nmac", "energy_unit", "distance_unit",
+        "w_nmac", "energy_unit", "distance_unit", "w_energy_to_go",
     )
 ])
 P = PARAMS.idx
@@ -73,6 +73,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
         "w_energy": rc.w_energy, "w_progress": rc.w_progress, "terminal_base": rc.terminal_base,
         "w_late": rc.w_late, "late_threshold": rc.late_threshold_s, "w_extra_energy": rc.w_extra_energy,
         "w_nmac": rc.w_nmac, "energy_unit": rc.energy_unit_j, "distance_unit": rc.distance_unit_m,
+        "w_energy_to_go": rc.w_energy_to_go,
     }
     out = np.zeros(OFFSET_TABLE + 2 * MAX_ACTIONS, dtype=np.float64)
     for name, v in values.items():

@@ -442,6 +442,7 @@ def step_row(prm, st, fl, ob, action):
     va = st[S.own_airspeed]
     cmd = wind_heading(rotate(u, oc, osn), w, va)
     d0 = st[S.dist_to_dest_m]
+    _vg0, t_togo0 = direct_leg(st)
     energy, nmac, min_r2 = advance(prm, st, fl, False, cmd, True)
     d1 = st[S.dist_to_dest_m]
     steps = int(fl[F.steps]) + 1
@@ -469,9 +470,11 @@ def step_row(prm, st, fl, ob, action):
         truncated = 1
     e_unit = prm[P.energy_unit]
     reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
+    _vg, t_direct = direct_leg(st)
+    if prm[P.w_energy_to_go] != 0.0:
+        reward += prm[P.w_energy_to_go] * st[S.own_power_w] * (t_direct - t_togo0) / e_unit
     extra = 0.0
     if terminated != 0 or truncated != 0:
-        _vg, t_direct = direct_leg(st)
         extra = st[S.own_energy_j] + st[S.own_power_w] * t_direct - st[S.route_energy_j]
         fl[F.phase] = Phase.ENDED
         st[S.end_time_s] = st[S.time_s]

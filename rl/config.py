@@ -133,15 +133,15 @@ class TrainConfig:
 
 
 def _quick_sim():
-    # the non-paper presets measure the progress term in km and add an NMAC penalty (both allowed
-    # by SPEC 4.4 as config). With distance in m the progress reward, 0.02 per step at 20 m/s,
+    # the quick and large presets use the paper-km reward: the progress term in km and an NMAC
+    # penalty (docs/rewards.md). With distance in m the progress reward, 0.02 per step at 20 m/s,
     # adds up over an episode to more than the terminal reward, so holding the route into the
     # NMAC returns more than resolving (see README, "Reward units").
-    return SimConfig(reward=RewardConfig(w_nmac=-1.0, distance_unit_m=1000.0))
+    return SimConfig(reward=RewardConfig.named("paper-km"))
 
 
 PRESETS = {
-    "paper": {},
+    "paper": dict(sim=SimConfig(reward=RewardConfig.named("paper"))),
     "quick": dict(epochs=30, updates_per_step=32, lr=3e-5, eps_end=0.25, eps_anneal_transitions=100_000,
                   replay_size=100_000, sim=_quick_sim()),
     "large": dict(train_scenarios=8192, val_scenarios=1000, epochs=30, updates_per_step=4, lr=3e-4, batch_size=1024,
@@ -205,6 +205,12 @@ def apply_overrides(cfg: TrainConfig, pairs) -> TrainConfig:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         if name not in fields:
             raise ConfigError(f"override {key!r}: {cls.__name__} has no field {name!r}; fields: {sorted(fields)}")
+        if cls is SimConfig and name == "reward":          # a named reward: sim.reward=energy
+            try:
+                target[name] = to_dict(RewardConfig.named(text))
+            except ConfigError as e:
+                raise ConfigError(f"override {key!r}: {e}") from None
+            continue
         default = getattr(cls(), name) if cls is not TrainConfig else getattr(TrainConfig(), name)
         try:
             target[name] = _parse_value(type(default), text)

@@ -220,7 +220,7 @@ class Trainer:
         if self.best is not None:
             final["best_epoch"] = self.best["epoch"]
             final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}
-        write_json(self.out / "final.json", final)
+        write_json(self.out / "final.json", _finite_or_none(final))
         tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
         np.savez(self.out / "tracks_val0.npz", **tracks)
         plots.training_figures(self.history, self.out / "figures")
@@ -287,6 +287,15 @@ class Trainer:
         torch.set_rng_state(ck["rng"]["torch"].cpu())
         if ck["rng"]["cuda"]:
             torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
+
+
+def _finite_or_none(x):
+    """A JSON-able copy with NaN/inf as None (a metric of an empty subset must not stop the write)."""
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
 def first_scenario_tracks(val_set, cfg, policy, device) -> dict:

@@ -77,7 +77,15 @@ def as_f64(x):
     return np.array(x.cpu().numpy() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
 
 
-def assert_state_close(kernel_state, twin_state, *, scale=1.0, radius_m=fe3lite.units.NMAC_RADIUS_M, what=""):
+def reward_atol(config) -> float:
+    """Tolerance of the reward column: the energy-to-go term is a float32 difference of two
+    ~20 kJ energies (ATOL_BY_UNIT["J"] / 10 in reward units), the other terms are small."""
+    rc = config.reward
+    return max(1e-5, abs(rc.w_energy_to_go) * ATOL_BY_UNIT["J"] / 10 / rc.energy_unit_j)
+
+
+def assert_state_close(kernel_state, twin_state, *, scale=1.0, radius_m=fe3lite.units.NMAC_RADIUS_M, what="",
+                       reward_atol=1e-5):
     """Compare a float32 kernel state with the float64 twin, column by column (inf == inf).
 
     In rows where d_cpa grazes the NMAC radius, t_in/t_out/time-to-conflict are not compared
@@ -88,6 +96,8 @@ def assert_state_close(kernel_state, twin_state, *, scale=1.0, radius_m=fe3lite.
         a, b = k[:, j], t[:, j]
         same_inf = np.isinf(a) & (a == b)
         atol = ATOL_BY_UNIT.get(col.unit, 1e-4) * scale
+        if col.name == "reward":
+            atol = reward_atol * scale
         with np.errstate(invalid="ignore"):
             ok = same_inf | (np.abs(a - b) <= atol + RTOL * scale * np.abs(b))
         if j in TANGENT_COLUMNS:

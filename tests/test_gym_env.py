@@ -360,3 +360,22 @@ def test_docs_cleanrl_style_loop_runs():
     # NEXT_STEP: the reset step after each episode end (but the ends of the last step) stores nothing
     reset_steps = len(ns["returns"]) - int(ns["autoreset"].sum())
     assert ns["size"] == 150 * envs.num_envs - reset_steps
+
+
+def test_default_reward_ranks_resolving_above_colliding():
+    """The adapter's default reward (``energy``): on every scenario, holding the route into the
+    intruder returns less than the 15 deg and the 45 deg constant turns, which resolve."""
+    env = Fe3liteGymEnv()
+    assert env.config.reward.name == "energy"
+    for index in range(4):
+        returns = {}
+        for label, action in (("collide", 45), ("resolve_15", 60), ("resolve_45", 90)):
+            env.reset(seed=11, options={"index": index})
+            total, done, info = 0.0, False, {}
+            while not done:
+                _, r, term, trunc, info = env.step(action)
+                total += r
+                done = term or trunc
+            returns[label] = (total, info["nmac"], info["resolved"])
+        assert returns["collide"][1] and not returns["resolve_15"][1] and returns["resolve_45"][2]
+        assert returns["collide"][0] < returns["resolve_45"][0] < returns["resolve_15"][0] < 0.0

@@ -28,7 +28,7 @@ def test_check_env_specs(paper8, schedule):
 
 def test_reward_terms_by_hand_on_a_scripted_episode(paper8):
     """Step reward w1*dE_s[kJ] + w2*dd_OD[m]; terminal 0.75 + w3*[t_c<60] + w4*dE_t[kJ] (+ w_nmac)."""
-    rc = RewardConfig(w_nmac=-0.7)
+    rc = RewardConfig.named("paper", w_nmac=-0.7)
     cfg = SimConfig(reward=rc)
     sim = fe3lite.Simulator(1, cfg)
     env = Fe3liteEnv(sim, paper8.select([0]), schedule="cycle")
@@ -66,7 +66,7 @@ def test_reward_terms_by_hand_on_a_scripted_episode(paper8):
 
 def test_late_and_nmac_terminal_terms():
     """Holding the route into the intruder ends in an NMAC with t_c = 0: the w3 and w_nmac terms apply."""
-    rc = RewardConfig(w_nmac=-2.0)
+    rc = RewardConfig.named("paper", w_nmac=-2.0)
     sim = fe3lite.Simulator(1, SimConfig(reward=rc))
     env = Fe3liteEnv(sim, fe3lite.generate("paper", 1, seed=9), schedule="cycle")
     td = env.reset()

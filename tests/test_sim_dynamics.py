@@ -265,7 +265,7 @@ def test_route_following_flyout_reaches_destination_with_route_energy():
 
 
 def test_truncation_is_separate_from_termination():
-    cfg = fe3lite.SimConfig(agent_time_limit_s=5.0)
+    cfg = fe3lite.SimConfig(agent_time_limit_s=5.0, reward=fe3lite.RewardConfig.named("paper"))
     sim = fe3lite.Simulator(4, cfg)
     sim.reset(fe3lite.generate("paper", 4, seed=7))
     for k in range(5):
@@ -308,9 +308,9 @@ def _assert_spec_reward(sim):
 
 
 def test_reward_is_the_spec_formula():
-    """SPEC 4.4 with the default weights, from the step's columns: random states (mostly
-    terminal) and paper episodes (mostly not)."""
-    sim = fe3lite.Simulator(64)
+    """docs/spec.md §4.4 with the memorandum's weights, from the step's columns: random states
+    (mostly terminal) and paper episodes (mostly not)."""
+    sim = fe3lite.Simulator(64, fe3lite.SimConfig(reward=fe3lite.RewardConfig.named("paper")))
     rng = random_connected(sim, seed=9)
     sim.step(torch.from_numpy(rng.integers(0, 91, 64)))
     terminated = list(_assert_spec_reward(sim))

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 import torch
-from simcheck import VARIED, assert_flags_equal, assert_obs_close, assert_state_close, random_connected
+from simcheck import (VARIED, assert_flags_equal, assert_obs_close, assert_state_close, random_connected,
+                      reward_atol)
 
 import fe3lite
 from fe3lite import _kernels
@@ -14,6 +15,7 @@ from fe3lite.power import power_w
 
 CONFIGS = {
     "default": fe3lite.SimConfig(),
+    "paper_reward": fe3lite.SimConfig(reward=fe3lite.RewardConfig.named("paper")),
     "turn_load_fine_substeps": fe3lite.SimConfig(
         substep_dt_s=0.05, decision_dt_s=0.5, max_heading_rate_deg_s=60.0, resolution_margin=0.5,
         power=fe3lite.PowerConfig(include_turn_load=True, drag_mode="projected"),
@@ -37,7 +39,7 @@ def test_step_matches_twin_on_random_states(name):
         sim.step(torch.from_numpy(action))
         twin.step(action)
         assert_flags_equal(sim.flags, twin.flags, what=f"step {k}: ")
-        assert_state_close(sim.state, twin.state, what=f"step {k}: ")
+        assert_state_close(sim.state, twin.state, what=f"step {k}: ", reward_atol=reward_atol(cfg))
         assert_obs_close(sim.obs, twin.obs, twin.state, what=f"step {k}: ")
         outcomes |= {(int(a), int(b), int(c)) for a, b, c in sim.flags[:, [F.resolved, F.nmac, F.truncated]]}
         # restart from the kernel's state so that float32 drift does not accumulate in the twin
@@ -68,14 +70,14 @@ def test_reset_and_episode_match_twin():
         sim.step(torch.from_numpy(action))
         twin.step(action)
     assert_flags_equal(sim.flags, twin.flags, what="episode: ")
-    assert_state_close(sim.state, twin.state, scale=40.0, what="episode: ")
+    assert_state_close(sim.state, twin.state, scale=40.0, what="episode: ", reward_atol=reward_atol(sim.config))
     assert_obs_close(sim.obs, twin.obs, twin.state, atol=1e-4, what="episode: ")
     # fly-out of the rows that ended, from the kernel's state
     twin = twin_of(sim)
     sim.flyout(max_steps=60)
     twin.flyout(max_steps=60)
     assert_flags_equal(sim.flags, twin.flags, what="fly-out: ")
-    assert_state_close(sim.state, twin.state, scale=40.0, what="fly-out: ")
+    assert_state_close(sim.state, twin.state, scale=40.0, what="fly-out: ", reward_atol=reward_atol(sim.config))
     assert_obs_close(sim.obs, twin.obs, twin.state, atol=1e-4, what="fly-out: ")
     assert (sim.flags[:, F.phase] == Phase.FLYOUT).any() or (sim.flags[:, F.phase] == Phase.ARRIVED).any()
 

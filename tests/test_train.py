@@ -16,7 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _strip_times(history):
-    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in history]
+    """History without timings; NaN (a metric of an empty subset) as None, so that it compares equal."""
+    nan = lambda v: None if isinstance(v, float) and v != v else v  # noqa: E731
+    return [{k: nan(v) for k, v in r.items() if not k.startswith("time/")} for r in history]
 
 
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
