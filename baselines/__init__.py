@@ -9,6 +9,7 @@ loop over scenarios). Each has a ``name`` and ``describe()`` (its settings, for 
 | ``none``     | fly the route (offset 0)                                                  |
 | ``mvp``      | Modified Voltage Potential, heading-only, ownship-only (``baselines.mvp``) |
 | ``exhaustive`` | best constant offset by batched search of all 91 (``baselines.exhaustive``) |
+| ``optimal``  | best single turn, 0.5 deg offsets, switch time in 0.1 s steps: the physical-limit reference (``baselines.optimal``) |
 | ``ddqn``     | greedy policy of a trained checkpoint (``rl.policy``)                     |
 
 ``make("mvp:margin=1.1,quantise=nearest")`` builds a resolver from a spec string (the CLI's
@@ -22,10 +23,11 @@ from fe3lite.config import ConfigError
 
 from .exhaustive import Exhaustive, ExhaustiveConfig
 from .mvp import MVP, MVPConfig
+from .optimal import Optimal, OptimalConfig
 from .simple import DDQN, NoResolution
 
-RESOLVERS = ("none", "mvp", "exhaustive", "ddqn")
-_CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig)}
+RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "ddqn")
+_CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig), "optimal": (Optimal, OptimalConfig)}
 
 
 def _parse_value(field, text):
@@ -77,5 +79,6 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
         raise ConfigError(f"{cfg_cls.__name__}: {e}") from None
 
 
-__all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NoResolution", "make",
+__all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NoResolution", "Optimal",
+           "OptimalConfig", "make",
            "parse_spec"]

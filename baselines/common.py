@@ -18,7 +18,7 @@ FLYOUT_TOLERANCE_M = 1.0   # a fly-out shorter than the straight distance left b
 
 def center_action(sim) -> int:
     """Index of the zero offset (fly the route heading)."""
-    return sim.config.max_offset_deg // sim.config.offset_step_deg
+    return sim.config.center_action
 
 
 def offset_to_action(sim, world_offset_deg: torch.Tensor) -> torch.Tensor:

@@ -19,6 +19,7 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 | ``delta_e_mean_kj`` / ``delta_e_p95_kj`` | dE_t over deconflicted scenarios: whole-flight energy (fly-out) minus the original route's energy |
 | ``delta_e_ratio_to_exhaustive`` | sum of dE_t / sum of exhaustive's dE_t over the scenarios both deconflict |
 | ``delta_e_excess_mean_kj`` | mean of (dE_t - exhaustive's dE_t) over the same scenarios |
+| ``delta_e_ratio_to_optimal`` | the same ratio against the optimal resolver (``baselines.optimal``, the physical limit) |
 | ``path_extension_mean_m`` | flown path minus the start-destination distance, deconflicted scenarios |
 | ``decisions_mean`` | decision steps per episode |
 | ``flyout_invalid_count`` | episodes whose fly-out flew less than the straight distance left (see below) |
@@ -55,6 +56,7 @@ METRICS = ("scenarios", "conflicts", "deconflicted_pct", "resolved_pct", "nmac_c
            "late_resolution_count",
            "delta_e_mean_kj", "delta_e_p95_kj", "delta_e_estimate_mean_kj",
            "delta_e_ratio_to_exhaustive", "delta_e_excess_mean_kj", "paired_with_exhaustive",
+           "delta_e_ratio_to_optimal",
            "path_extension_mean_m", "decisions_mean", "flyout_invalid_count", "wall_s")
 
 
@@ -127,7 +129,10 @@ def run(resolver, evalset, *, batch_size: int = 10_000, device=None) -> Run:
     """Fly ``resolver`` over every scenario of ``evalset`` (with fly-out) and time it."""
     if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
-    sim = Simulator(min(batch_size, len(evalset)), evalset.sim_config, device=device)
+    config = evalset.sim_config
+    if hasattr(resolver, "sim_config"):         # a resolver that flies in a finer simulator (optimal)
+        config = resolver.sim_config(config)
+    sim = Simulator(min(batch_size, len(evalset)), config, device=device)
     hook = _EpisodeEnd(sim)
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -144,9 +149,22 @@ def _stat(x, fn):
     return float(fn(x)) if len(x) else math.nan
 
 
-def summarize(r: Run, reference: Run | None = None) -> dict:
+def _paired_ratio(r: Run, ok, reference: Run):
+    """(sum dE_t / sum reference dE_t, mean excess J, pairs) over the scenarios both deconflicted."""
+    if len(reference.outcomes) != len(r.outcomes):
+        raise ValueError(f"reference run has {len(reference.outcomes)} scenarios, this run {len(r.outcomes)}: "
+                         "they must be the same evaluation set")
+    both = ok & reference.deconflicted & reference.flyout_valid
+    de, ref = r.delta_e_j, reference.delta_e_j
+    if not both.any():
+        return math.nan, math.nan, 0
+    return float(de[both].sum() / ref[both].sum()), float((de[both] - ref[both]).mean()), int(both.sum())
+
+
+def summarize(r: Run, reference: Run | None = None, optimal: Run | None = None) -> dict:
     """The metrics of the module table for one run; ``reference`` is the exhaustive run on the
-    same set (for the energy ratio), or None."""
+    same set (for the energy ratio), or None; ``optimal`` the optimal resolver's run (for
+    ``delta_e_ratio_to_optimal``), or None."""
     o = r.outcomes
     c = r.conflict
     n = int(c.sum())
@@ -178,15 +196,11 @@ def summarize(r: Run, reference: Run | None = None) -> dict:
         "wall_s": r.wall_s,
     }
     if reference is not None:
-        if len(reference.outcomes) != len(o):
-            raise ValueError(f"reference run has {len(reference.outcomes)} scenarios, this run {len(o)}: "
-                             "they must be the same evaluation set")
-        both = ok & reference.deconflicted & reference.flyout_valid
-        ref = reference.delta_e_j
-        out["paired_with_exhaustive"] = int(both.sum())
-        if both.any():
-            out["delta_e_ratio_to_exhaustive"] = float(de[both].sum() / ref[both].sum())
-            out["delta_e_excess_mean_kj"] = float((de[both] - ref[both]).mean()) / 1000.0
+        ratio, excess, pairs = _paired_ratio(r, ok, reference)
+        out["paired_with_exhaustive"] = pairs
+        out["delta_e_ratio_to_exhaustive"] = ratio
+        out["delta_e_excess_mean_kj"] = excess / 1000.0
+    out["delta_e_ratio_to_optimal"] = _paired_ratio(r, ok, optimal)[0] if optimal is not None else math.nan
     return out
 
 

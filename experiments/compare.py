@@ -1,6 +1,6 @@
 """Resolver comparison: every resolver on every evaluation set, same scenarios, same metrics.
 
-    uv run python experiments/compare.py                     # none, mvp, exhaustive; all sets
+    uv run python experiments/compare.py                     # none, mvp, exhaustive, optimal; all sets
     uv run python experiments/compare.py --ddqn runs/s0/checkpoints/final.pt \\
         runs/s1/checkpoints/final.pt runs/s2/checkpoints/final.pt   # + DDQN over 3 seeds
     uv run python experiments/compare.py --sets paper_validation --count 8 --out /tmp/cmp  # smoke
@@ -9,7 +9,8 @@ Sets are ``fe3lite.evalsets`` (``--count`` overrides every set's size, taking th
 scenarios of the same seed). Resolvers are ``baselines.make`` specs, e.g. ``mvp`` or
 ``mvp:quantise=nearest,head_on_turn=bluesky``; each ``--ddqn`` checkpoint is one training
 seed, reported as mean and spread (sample std) over the seeds. The exhaustive search runs
-first on each set, as the reference of the energy ratio.
+first on each set, as the reference of the energy ratio; the optimal resolver (the best single
+turn, ``baselines.optimal``) is the reference of the second ratio.
 
 Writes to ``--out`` (atomically): ``compare.json`` (all metrics, per-seed values, settings,
 machine, versions, wall times), ``compare.md`` (one table per set), ``success_energy.png``
@@ -32,7 +33,7 @@ import baselines
 from baselines import evaluate
 from fe3lite import atomic, evalsets, runtime
 
-DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive")
+DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive", "optimal")
 
 # (metric key, column header, format) of the Markdown tables
 COLUMNS = (
@@ -47,7 +48,8 @@ COLUMNS = (
     ("late_resolution_count", "late (t_c < 60 s)", "{:.0f}"),
     ("delta_e_mean_kj", "ΔE_t mean (kJ)", "{:.3f}"),
     ("delta_e_p95_kj", "ΔE_t p95 (kJ)", "{:.3f}"),
-    ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.2f}"),
+    ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.3f}"),
+    ("delta_e_ratio_to_optimal", "ΔE_t / optimal", "{:.3f}"),
     ("path_extension_mean_m", "path ext. (m)", "{:.1f}"),
     ("decisions_mean", "decisions", "{:.1f}"),
     ("flyout_invalid_count", "fly-out invalid", "{:.0f}"),
@@ -60,7 +62,7 @@ def parse_args(argv=None):
     p.add_argument("--sets", nargs="+", default=list(evalsets.NAMES), metavar="SET",
                    help=f"evaluation sets (default: all): {', '.join(evalsets.NAMES)}")
     p.add_argument("--resolvers", nargs="+", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
-                   help="resolver specs (default: none mvp exhaustive), e.g. mvp:margin=1.1")
+                   help="resolver specs (default: none mvp exhaustive optimal), e.g. mvp:margin=1.1")
     p.add_argument("--ddqn", nargs="+", default=[], metavar="PATH", help="DDQN checkpoints, one per training seed")
     p.add_argument("--count", type=int, default=None, help="override every set's size (first N scenarios)")
     p.add_argument("--batch-size", type=int, default=10_000, help="simulator rows per rollout chunk")
@@ -260,9 +262,10 @@ def main(argv=None) -> dict:
             _log(f"{set_name:17s} {'ddqn[' + str(i) + ']':28s} {runs[f'ddqn[{i}]'].wall_s:7.1f} s")
         wall_set = time.perf_counter() - t_set
         ref = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "exhaustive"), None)
-        summary = {spec: evaluate.summarize(runs[spec], ref) for spec in specs}
+        opt = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "optimal"), None)
+        summary = {spec: evaluate.summarize(runs[spec], ref, opt) for spec in specs}
         ordered = {s: summary[s] for s in args.resolvers}      # table rows in the order asked for
-        per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref) for i in range(len(args.ddqn))]
+        per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref, opt) for i in range(len(args.ddqn))]
         if per_seed:
             ordered["ddqn"] = evaluate.aggregate(per_seed)
         results["sets"][set_name] = {"evalset": es.describe(), "summary": ordered, "ddqn_seeds": list(args.ddqn),

@@ -33,7 +33,7 @@ class ConstantOffset:
     """policy(sim) -> the same heading offset (deg, route frame) for every row."""
 
     def __init__(self, offset_deg: int, sim_config):
-        half = sim_config.max_offset_deg // sim_config.offset_step_deg
+        half = sim_config.center_action
         k = half + round(offset_deg / sim_config.offset_step_deg)
         if not 0 <= k < sim_config.n_actions:
             raise ValueError(f"--policy offset:{offset_deg} is out of range: the offset must be within "

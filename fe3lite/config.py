@@ -153,7 +153,7 @@ class SimConfig:
     agent_time_limit_s: float = 300.0
     sim_time_limit_s: float = 4100.0
     max_offset_deg: int = 45
-    offset_step_deg: int = 1
+    offset_step_deg: float = 1           # an int, or a fraction of a degree (finer actions, max 181)
     power: PowerConfig = field(default_factory=PowerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
 
@@ -168,11 +168,14 @@ class SimConfig:
                f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")
         _check(isinstance(self.resolution_margin, (int, float)) and 0 <= self.resolution_margin <= 10,
                "SimConfig.resolution_margin", self.resolution_margin, "in [0, 10]")
-        for n_ in ("max_offset_deg", "offset_step_deg"):
-            v = getattr(self, n_)
-            _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"SimConfig.{n_}", v, "a positive int")
-        _check(self.max_offset_deg <= 90 and self.max_offset_deg % self.offset_step_deg == 0,
-               "SimConfig.max_offset_deg", self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
+        v = self.max_offset_deg
+        _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "SimConfig.max_offset_deg", v, "a positive int")
+        v = self.offset_step_deg
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+               "SimConfig.offset_step_deg", v, "a number > 0")
+        half = self.max_offset_deg / self.offset_step_deg
+        _check(self.max_offset_deg <= 90 and abs(half - round(half)) < 1e-9, "SimConfig.max_offset_deg",
+               self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
         _check(isinstance(self.power, PowerConfig), "SimConfig.power", self.power, "a PowerConfig")
         _check(isinstance(self.reward, RewardConfig), "SimConfig.reward", self.reward, "a RewardConfig")
 
@@ -181,12 +184,17 @@ class SimConfig:
         return round(self.decision_dt_s / self.substep_dt_s)
 
     @property
+    def center_action(self) -> int:
+        """Index of the zero offset (fly the route heading)."""
+        return round(self.max_offset_deg / self.offset_step_deg)
+
+    @property
     def n_actions(self) -> int:
-        return 2 * self.max_offset_deg // self.offset_step_deg + 1
+        return 2 * self.center_action + 1
 
     def offset_deg(self, action_index):
         """Heading offset (deg, positive = right/clockwise) of an action index."""
-        return (action_index - self.max_offset_deg // self.offset_step_deg) * self.offset_step_deg
+        return (action_index - self.center_action) * self.offset_step_deg
 
     def replace(self, **changes) -> "SimConfig":
         return dataclasses.replace(self, **changes)

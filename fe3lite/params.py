@@ -29,7 +29,7 @@ PARAMS = Layout([
 P = PARAMS.idx
 POWER_NAMES = PARAMS.names[P.mass:P.eta_e + 1]   # the entries of ``power_values``
 OFFSET_TABLE = len(PARAMS)          # cos of offset k at OFFSET_TABLE + 2k, sin at OFFSET_TABLE + 2k + 1
-MAX_ACTIONS = 181
+MAX_ACTIONS = 1801       # 45 deg in 0.05 deg steps, each side (the optimal resolver's grid)
 
 # numerical thresholds shared by the kernels and their NumPy twin (``reference.py``)
 EPS_V2 = 1e-6        # |v|^2 below this (m^2/s^2): treated as non-converging / not moving
@@ -67,7 +67,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
         "broadcast_range": cfg.broadcast_range_m, "lookahead": cfg.lookahead_s,
         "resolve_radius": cfg.nmac_radius_m * (1 + cfg.resolution_margin),
         "agent_time_limit": cfg.agent_time_limit_s, "sim_time_limit": cfg.sim_time_limit_s,
-        "n_actions": cfg.n_actions, "center_action": cfg.max_offset_deg // cfg.offset_step_deg,
+        "n_actions": cfg.n_actions, "center_action": cfg.center_action,
         "offset_step_deg": cfg.offset_step_deg,
         **power_values(cfg.power),
         "w_energy": rc.w_energy, "w_progress": rc.w_progress, "terminal_base": rc.terminal_base,
@@ -79,7 +79,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
     for name, v in values.items():
         out[PARAMS.index(name)] = v
     # offsets symmetric by construction: the table for -k is the exact mirror of +k
-    half = cfg.max_offset_deg // cfg.offset_step_deg
+    half = cfg.center_action
     for k in range(cfg.n_actions):
         off = math.radians(abs(k - half) * cfg.offset_step_deg)
         out[OFFSET_TABLE + 2 * k] = math.cos(off)

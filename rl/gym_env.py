@@ -203,7 +203,7 @@ class _Core:
         self._src = torch.zeros(n, len(SCENARIO), dtype=torch.float32, device=self.sim.device)
         self._action = torch.zeros(n, dtype=torch.int64, device=self.sim.device)
         self._scenario_index = np.zeros(n, dtype=np.int64)
-        self._center = self.config.max_offset_deg // self.config.offset_step_deg
+        self._center = self.config.center_action
 
     def _start_streams(self, seed):
         """Restart every row's stream at its first scenario for this seed."""
