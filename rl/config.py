@@ -8,6 +8,9 @@ Presets:
   zeta 0.99, MLP 3 x 64 LeakyReLU, no NMAC penalty, reward distance in m).
 - ``quick``: the README's main job: a few minutes on 2 CPU cores.
 - ``large``: thousands of parallel scenarios (for a GPU).
+- ``default``: the shipped model ``models/default.pt``: the ``energy`` reward, a mixed pool of
+  100,000 training scenarios (256 per epoch), demonstrations from the exhaustive search
+  (pretraining and a share of every batch), validation on seed 3 (no evaluation set).
 - ``tiny``: seconds; for smoke tests.
 """
 
@@ -56,6 +59,14 @@ class TrainConfig:
     remote: bool = False                 # run the simulator in its own process (shared memory + FIFOs)
     torch_threads: int = 1               # torch intra-op threads (0: torch's default); one is fastest for a
                                          # 64-wide MLP on a small CPU shared with the simulator's threads
+    # learning levers (docs/results/levers.md); the defaults leave the memorandum's protocol as it is
+    train_mix: str = "paper"             # "paper": train_side of the paper family; "mixed": + stress families
+    pool_scenarios: int = 0              # > train_scenarios: a training pool; each epoch flies its next slice
+    demo_scenarios: int = 0              # pool scenarios flown by the exhaustive search as demonstrations
+    demo_fraction: float = 0.25          # share of every mini-batch drawn from the demonstrations
+    demo_margin: float = 0.8             # DQfD large-margin loss: margin of the expert action
+    demo_weight: float = 1.0             # ... and its weight
+    pretrain_updates: int = 0            # updates on demonstrations alone before the first epoch
     # simulator and reward (SPEC 2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -91,6 +102,24 @@ class TrainConfig:
             _bad("eps_end", self.eps_end, f"<= eps_init ({self.eps_init})")
         if self.learner not in ("fused", "torchrl"):
             _bad("learner", self.learner, "'fused' or 'torchrl'")
+        if self.train_mix not in ("paper", "mixed"):
+            _bad("train_mix", self.train_mix, "'paper' or 'mixed'")
+        for k in ("pool_scenarios", "demo_scenarios", "pretrain_updates"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                _bad(k, v, "an int >= 0")
+        if self.demo_scenarios > max(self.pool_scenarios, self.train_scenarios):
+            _bad("demo_scenarios", self.demo_scenarios, "<= the training scenarios (pool_scenarios or train_scenarios)")
+        if not (isinstance(self.demo_fraction, (int, float)) and 0 <= self.demo_fraction < 1):
+            _bad("demo_fraction", self.demo_fraction, "in [0, 1)")
+        for k in ("demo_margin", "demo_weight"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                _bad(k, v, "a finite number >= 0")
+        if (self.demo_scenarios or self.pretrain_updates) and self.learner != "fused":
+            _bad("learner", self.learner, "'fused' when demonstrations are used (demo_scenarios > 0)")
+        if self.pretrain_updates and not self.demo_scenarios:
+            _bad("pretrain_updates", self.pretrain_updates, "0 unless demo_scenarios > 0")
         if self.activation not in ("leaky_relu", "relu", "tanh"):
             _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
@@ -147,6 +176,12 @@ PRESETS = {
     "large": dict(train_scenarios=8192, val_scenarios=1000, epochs=30, updates_per_step=4, lr=3e-4, batch_size=1024,
                   eps_end=0.05, eps_anneal_transitions=2_000_000, replay_size=1_000_000, soft_update_zeta=0.95,
                   device="auto", sim=_quick_sim()),
+    # the shipped model (models/default.pt): the energy reward, a 100k mixed training pool, DQfD-style
+    # demonstrations from the exhaustive search (pretraining + a quarter of every batch), then Double DQN
+    "default": dict(train_mix="mixed", pool_scenarios=100_000, train_scenarios=256, val_seed=3, val_side="both",
+                    epochs=10, updates_per_step=8, lr=1e-4, eps_init=0.2, eps_end=0.02,
+                    eps_anneal_transitions=200_000, replay_size=200_000, demo_scenarios=2000, demo_fraction=0.25,
+                    demo_margin=0.1, demo_weight=1.0, pretrain_updates=20_000, sim=SimConfig()),
     "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
                  warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
 }

@@ -171,8 +171,10 @@ class FusedLearner(_LossStats):
         """Loss and gradients of the Double DQN objective on one batch (no optimiser step)."""
         return self._loss_and_grads(torch.cat([obs, next_obs]), action, reward, terminated)
 
-    def _loss_and_grads(self, obs_both, action, reward, terminated):
-        """As ``loss_and_grads`` with s and s' stacked in one (2b, obs_dim) tensor."""
+    def _loss_and_grads(self, obs_both, action, reward, terminated, n_demo=0):
+        """As ``loss_and_grads`` with s and s' stacked in one (2b, obs_dim) tensor. The last
+        ``n_demo`` rows are demonstrations: they add the large-margin loss of DQfD (Hester et
+        al. 2018), demo_weight * mean(max_a [Q(s, a) + margin [a != a_E]] - Q(s, a_E))."""
         p = [t.detach() for t in self.params]
         b = obs_both.shape[0] // 2
         next_obs = obs_both[b:]
@@ -192,6 +194,15 @@ class FusedLearner(_LossStats):
         td = q_sa - y
         loss = (td * td).mean()
         g = torch.zeros_like(q).scatter_(-1, a, td * (2.0 / td.shape[0]))
+        if n_demo:
+            qd = q[b - n_demo:].detach()
+            ad = a[b - n_demo:]
+            plus = (qd + self.demo_margin).scatter_(-1, ad, qd.gather(-1, ad))
+            best = plus.max(dim=-1, keepdim=True)
+            loss = loss + self.demo_weight * (best.values - qd.gather(-1, ad)).mean()
+            w = self.demo_weight / n_demo
+            minus = torch.full((n_demo, 1), -w, dtype=qd.dtype, device=qd.device)
+            g[b - n_demo:] += torch.zeros_like(qd).scatter_(-1, best.indices, w).scatter_add_(-1, ad, minus)
         grads = [None] * len(p)
         n = len(p) // 2
         for k in range(n - 1, -1, -1):
@@ -235,9 +246,45 @@ class FusedLearner(_LossStats):
         self.count += 1
 
     def update(self, n: int):
+        if self.demos is not None and self.n_demo:
+            for _ in range(n):
+                self._apply(*self._loss_and_grads(*self._sample_with_demos(self.batch_size - self.n_demo),
+                                                  n_demo=self.n_demo))
+            return
         for _ in range(n):
             x, act, rew, term = self._sample_stacked()
             self._apply(*self._loss_and_grads(x, act, rew, term))
+
+    # -- demonstrations (DQfD-style): a fixed set of expert transitions, a share of every batch
+    demos = None
+    n_demo = 0
+    demo_margin = 0.8
+    demo_weight = 1.0
+
+    def set_demos(self, demos: dict, *, fraction: float, margin: float, weight: float):
+        """demos: tensors obs (N, d), action (N,), reward (N,), next_obs (N, d), terminated (N,)."""
+        self.demos = {k: v.to(self.params[0].device) for k, v in demos.items()}
+        self.n_demo = max(1, round(fraction * self.batch_size)) if fraction > 0 else 0
+        self.demo_margin, self.demo_weight = float(margin), float(weight)
+
+    def _sample_with_demos(self, n_replay: int):
+        """[s; s'] (2b, d), a, r, terminated: n_replay rows from the replay, then the demo rows."""
+        d = self.demos
+        nd = self.batch_size - n_replay
+        j = torch.randint(d["obs"].shape[0], (nd,), device=d["obs"].device)
+        parts = [(d["obs"][j], d["action"][j], d["reward"][j].reshape(-1, 1), d["next_obs"][j],
+                  d["terminated"][j].reshape(-1, 1))]
+        if n_replay:
+            obs, act, rew, nobs, term = self._views or self._storage_views()
+            i = torch.randint(len(self.replay), (n_replay,), device=obs.device)
+            parts.insert(0, (obs[i], act[i], rew[i].reshape(-1, 1), nobs[i], term[i].reshape(-1, 1).to(obs.dtype)))
+        o, a, r, no, t = (torch.cat(x) for x in zip(*parts))
+        return torch.cat([o, no]), a, r, t
+
+    def pretrain(self, n: int):
+        """n updates on demonstrations only (before any environment step)."""
+        for _ in range(n):
+            self._apply(*self._loss_and_grads(*self._sample_with_demos(0), n_demo=self.batch_size))
 
     @torch.no_grad()
     def soft_update(self):

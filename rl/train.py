@@ -45,7 +45,11 @@ EVAL_EXTRA = ("deconflicted_strict_pct", "los_after_resolution_count", "min_sep_
 
 
 def scenario_sets(cfg: TrainConfig):
-    train = fe3lite.generate("paper", cfg.train_scenarios, seed=cfg.train_seed, params={"side": cfg.train_side})
+    """(training scenarios, validation scenarios); with pool_scenarios, the training set is the pool."""
+    from .pools import training_pool
+
+    n = max(cfg.pool_scenarios, cfg.train_scenarios)
+    train = training_pool(n, cfg.train_seed, cfg.train_mix, cfg.train_side)
     val = fe3lite.generate("paper", cfg.val_scenarios, seed=cfg.val_seed, params={"side": cfg.val_side})
     return train, val
 
@@ -82,7 +86,12 @@ class Trainer:
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
-        self.train_set, self.val_set = scenario_sets(cfg)
+        self.pool, self.val_set = scenario_sets(cfg)
+        self.pool_table = None
+        self.train_set = self.pool
+        if len(self.pool) > cfg.train_scenarios:       # each epoch flies the next train_scenarios of the pool
+            self.pool_table = self.pool.tensor(self.device)
+            self.train_set = self.pool.select(np.arange(cfg.train_scenarios))
         from fe3lite.ipc import make_simulator
 
         sim = make_simulator(cfg.envs, cfg.sim, device=self.device, remote=cfg.remote)
@@ -101,6 +110,15 @@ class Trainer:
             self.learner = FusedLearner(self.qnet, self.replay, **kw)
         else:
             self.learner = TorchRLLearner(self.actor, self.replay, **kw)
+        self.demo_info = {}
+        if cfg.demo_scenarios:
+            from .pools import exhaustive_demos
+
+            t0 = time.perf_counter()
+            demos = exhaustive_demos(self.pool.select(np.arange(cfg.demo_scenarios)), cfg.sim, self.device)
+            self.learner.set_demos(demos, fraction=cfg.demo_fraction, margin=cfg.demo_margin,
+                                   weight=cfg.demo_weight)
+            self.demo_info = {"transitions": int(demos["obs"].shape[0]), "wall_s": time.perf_counter() - t0}
         self.val_sim = make_simulator(cfg.val_scenarios, cfg.sim, device=self.device, remote=cfg.remote)
         self.history = []
         self.best = None
@@ -121,6 +139,10 @@ class Trainer:
     # ------------------------------------------------------------------ one epoch -
     def collect_epoch(self):
         cfg, env = self.cfg, self.env
+        if self.pool_table is not None:
+            start = (self.epoch * cfg.train_scenarios) % len(self.pool)
+            idx = torch.arange(start, start + cfg.train_scenarios, device=self.device) % len(self.pool)
+            env.table.copy_(self.pool_table[idx])
         order = None
         if cfg.shuffle:
             order = torch.randperm(env.n_scenarios, device=self.device)
@@ -163,6 +185,11 @@ class Trainer:
 
         bar = tqdm(total=cfg.epochs, initial=self.epoch, desc=cfg.run_name, disable=not self.progress,
                    dynamic_ncols=True)
+        if cfg.pretrain_updates and self.epoch == 0 and self.updates == 0:
+            t0 = time.perf_counter()
+            self.learner.pretrain(cfg.pretrain_updates)
+            self.updates += cfg.pretrain_updates
+            self.demo_info["pretrain_s"] = time.perf_counter() - t0
         while self.epoch < cfg.epochs:
             t0 = time.perf_counter()
             steps, t_env, t_learn = self.collect_epoch()
@@ -217,6 +244,9 @@ class Trainer:
                 logger.close()
         final = metrics.set_metrics(val)
         final["epochs"] = self.epoch
+        if self.demo_info:
+            final["demonstrations"] = self.demo_info
+        final["train_wall_s"] = sum(r["time/epoch_s"] for r in self.history)
         if self.best is not None:
             final["best_epoch"] = self.best["epoch"]
             final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}

@@ -117,3 +117,40 @@ def test_epsilon_schedule_is_linear_in_transitions():
     assert torch.all(eg(td)["action"] == 7)
     eg.eps.fill_(1.0)
     assert (eg(TensorDict({"action": torch.full((500,), 7)}, [500]))["action"] != 7).float().mean() > 0.9
+
+
+def test_demonstration_margin_loss_and_gradients_match_autograd():
+    """The fused learner's DQfD term: loss and gradients equal autograd's on the written formula,
+    TD over the whole batch + weight * mean over the demo rows of max_a[Q + margin [a != a_E]] - Q(a_E)."""
+    _, q2, _, fused, _ = _pair()
+    fused.set_demos({"obs": torch.zeros(1, 10), "action": torch.zeros(1, dtype=torch.int64),
+                     "reward": torch.zeros(1), "next_obs": torch.zeros(1, 10), "terminated": torch.zeros(1)},
+                    fraction=0.25, margin=0.3, weight=0.7)
+    b = _batch(64, seed=5)
+    obs, act, rew, nobs, term = _flat(b)
+    nd = 16
+    loss, grads = fused._loss_and_grads(torch.cat([obs, nobs]), act, rew, term, n_demo=nd)
+    # autograd on a copy of the online net, the target from the fused learner's target params
+    params = [p.detach().clone().requires_grad_(True) for p in fused.params]
+
+    def mlp(x, ps):
+        h = x
+        for k in range(0, len(ps), 2):
+            h = h @ ps[k].T + ps[k + 1]
+            if k < len(ps) - 2:
+                h = torch.nn.functional.leaky_relu(h, 0.01)
+        return h
+
+    q = mlp(obs, params)
+    with torch.no_grad():
+        a_star = mlp(nobs, params).argmax(-1, keepdim=True)
+        y = rew + 0.99 * (1 - term) * mlp(nobs, fused.target).gather(-1, a_star)
+    td = ((q.gather(-1, act[:, None]) - y) ** 2).mean()
+    qd, ad = q[-nd:], act[-nd:, None]
+    plus = qd + 0.3 * (1 - torch.nn.functional.one_hot(ad[:, 0], 91).float())
+    want = td + 0.7 * (plus.max(-1).values - qd.gather(-1, ad)[:, 0]).mean()
+    want.backward()
+    assert float(loss) == pytest.approx(float(want), rel=1e-5)
+    for g, p in zip(grads, params):
+        torch.testing.assert_close(g, p.grad, rtol=1e-4, atol=1e-6)
+    assert fused.n_demo == 16

@@ -1,0 +1,75 @@
+"""Training scenario pools and demonstrations (docs/results/levers.md).
+
+- ``training_pool``: the training scenarios of a run. ``train_mix="paper"`` is the memorandum's
+  set (paper family, ``train_side``); ``"mixed"`` draws equal parts of the paper family (both
+  sides) and of the stress families' parameter ranges (crossing-time offset U[-7, 7] s,
+  airspeeds U[10, 20] m/s, wind U[0, 10] m/s), each part from its own seed derived from
+  ``train_seed``. No seed reserved for evaluation (``fe3lite.evalsets.RESERVED_SEEDS``) is used.
+- ``exhaustive_demos``: the transitions of the exhaustive search's episodes on a set of
+  scenarios, (s, a, r, s', terminated), for demonstration losses and pretraining.
+"""
+
+import numpy as np
+import torch
+
+import fe3lite
+from fe3lite.config import ConfigError
+from fe3lite.evalsets import RESERVED_SEEDS
+from fe3lite.layout import F
+from fe3lite.scenarios import ScenarioSet
+
+MIXED_PARTS = (
+    {"side": "both"},
+    {"side": "both", "crossing_time_offset_s": [-7.0, 7.0]},
+    {"side": "both", "own_speed_m_s": [10.0, 20.0], "intruder_speed_m_s": [10.0, 20.0]},
+    {"side": "both", "wind_speed_m_s": [0.0, 10.0]},
+)
+
+
+def part_seeds(train_seed: int) -> list:
+    """Seeds of the mixed pool's parts: 10,000 + 10 x train_seed + part (clear of the evaluation seeds)."""
+    return [10_000 + 10 * train_seed + k for k in range(len(MIXED_PARTS))]
+
+
+def training_pool(count: int, seed: int, mix: str, side: str) -> ScenarioSet:
+    if mix == "paper":
+        if seed in RESERVED_SEEDS:
+            raise ConfigError(f"TrainConfig.train_seed={seed} is invalid: it is reserved for evaluation sets")
+        return fe3lite.generate("paper", count, seed=seed, params={"side": side})
+    if mix != "mixed":
+        raise ConfigError(f"TrainConfig.train_mix={mix!r} is invalid: must be 'paper' or 'mixed'")
+    sizes = [count // len(MIXED_PARTS) + (k < count % len(MIXED_PARTS)) for k in range(len(MIXED_PARTS))]
+    parts = [fe3lite.generate("paper", n, seed=s, params=p)
+             for n, s, p in zip(sizes, part_seeds(seed), MIXED_PARTS) if n > 0]
+    table = np.concatenate([p.table for p in parts])
+    labels = {k: np.concatenate([p.labels[k] for p in parts]) for k in parts[0].labels}
+    # interleave the parts so that any slice of the pool mixes them
+    order = np.argsort(np.concatenate([np.arange(len(p.table)) * len(parts) + j for j, p in enumerate(parts)]),
+                       kind="stable")
+    return ScenarioSet(table[order], {k: v[order] for k, v in labels.items()}, "paper",
+                       {"mixed": [dict(p) for p in MIXED_PARTS]}, seed)
+
+
+@torch.no_grad()
+def exhaustive_demos(scenarios: ScenarioSet, sim_config, device, batch_size: int = 2048) -> dict:
+    """Transitions of the exhaustive search's episodes: obs, action, reward, next_obs, terminated."""
+    from baselines.exhaustive import Exhaustive
+
+    out = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated")}
+    n = len(scenarios)
+    for lo in range(0, n, batch_size):
+        chunk = scenarios.select(np.arange(lo, min(n, lo + batch_size)))
+        sim = fe3lite.Simulator(len(chunk), sim_config, device=device)
+        sim.reset(chunk)
+        resolver = Exhaustive()
+        while bool(sim.connected.any()):
+            valid = sim.connected.clone()
+            obs = sim.obs[valid].clone()
+            act = resolver(sim)
+            sim.step(act, check=False)
+            out["obs"].append(obs)
+            out["action"].append(act[valid])
+            out["reward"].append(sim.reward[valid].clone())
+            out["next_obs"].append(sim.obs[valid].clone())
+            out["terminated"].append((sim.flags[valid, F.terminated] != 0).float())
+    return {k: torch.cat(v) for k, v in out.items()}
