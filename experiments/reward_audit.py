@@ -107,6 +107,8 @@ def audit_reward(reward_name, policies, count, gamma, cheap_tolerance, device=No
         rows[name] = {"return_mean": float(ret[c].mean()), "deconflicted_pct": 100.0 * float(r.deconflicted[c].mean()),
                       "nmac": int((r.outcomes["nmac"][c] != 0).sum()),
                       "delta_e_mean_j": float(r.delta_e_j[c & r.deconflicted].mean()) if (c & r.deconflicted).any()
+                      else math.nan,
+                      "delta_e_max_j": float(r.delta_e_j[c & r.deconflicted].max()) if (c & r.deconflicted).any()
                       else math.nan, "wall_s": r.wall_s}
         per[name] = (ret, r.deconflicted & c, r.delta_e_j)
     safe = [n for n, m in rows.items() if m["deconflicted_pct"] == 100.0]
@@ -147,12 +149,13 @@ def markdown(results, meta) -> str:
                   f"within {100 * meta['cheap_tolerance']:.0f} % of that scenario's cheapest: "
                   f"{a['per_scenario_good_pct']:.0f} % of {a['scenarios']}. Return margin of the best safe policy "
                   f"over the best unsafe one: {a['margin_safe_over_unsafe']:.4f}.", "",
-                  "| policy | return | deconflicted % | NMAC | ΔE_t mean (J) |", "|---|---|---|---|---|"]
+                  "| policy | return | deconflicted % | NMAC | ΔE_t mean (J) | ΔE_t max (J) |", "|---|---|---|---|---|---|"]
         order = sorted(a["policies"], key=lambda n: -a["policies"][n]["return_mean"])
         for n in order:
             m = a["policies"][n]
             de = "–" if not math.isfinite(m["delta_e_mean_j"]) else f"{m['delta_e_mean_j']:.1f}"
-            lines.append(f"| {n} | {m['return_mean']:.4f} | {m['deconflicted_pct']:.0f} | {m['nmac']} | {de} |")
+            dx = "–" if not math.isfinite(m["delta_e_max_j"]) else f"{m['delta_e_max_j']:.1f}"
+            lines.append(f"| {n} | {m['return_mean']:.4f} | {m['deconflicted_pct']:.0f} | {m['nmac']} | {de} | {dx} |")
         lines.append("")
     lines.append(f"Command: `{meta['command']}`; {meta['wall_s']:.0f} s on {meta['machine']['cpu']} "
                  f"({meta['machine']['cores']} cores, backend {meta['backend']}).")
