@@ -63,7 +63,10 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    run_dir = Path(args.checkpoint).resolve().parent.parent
+    ck_path = Path(args.checkpoint).resolve()
+    # runs/<name>/checkpoints/x.pt -> runs/<name>/eval.json; any other checkpoint (models/default.pt)
+    # -> runs/eval-<stem>/eval.json
+    run_dir = ck_path.parent.parent if ck_path.parent.name == "checkpoints" else Path("runs") / f"eval-{ck_path.stem}"
     out = Path(args.out) if args.out else run_dir / "eval.json"
     sim = fe3lite.Simulator(min(args.batch, len(scen)), sim_cfg, device=rt.device)
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "scenarios": repr(scen), "generator": scen.generator,
@@ -87,7 +90,9 @@ def main(argv=None):
     result = {**meta, "wall_s": wall, "metrics": metrics.set_metrics(outcomes)}
     if not args.no_outcomes:
         result["outcomes"] = {k: v.tolist() for k, v in outcomes.columns.items()}
-    write_json(out, result)
+    from rl.train import _finite_or_none
+
+    write_json(out, _finite_or_none(result))
     print(json.dumps({"out": str(out), **result["metrics"], "wall_s": round(wall, 2)}))
     return 0
 

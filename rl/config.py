@@ -67,6 +67,8 @@ class TrainConfig:
     demo_margin: float = 0.8             # DQfD large-margin loss: margin of the expert action
     demo_weight: float = 1.0             # ... and its weight
     pretrain_updates: int = 0            # updates on demonstrations alone before the first epoch
+    dagger_states: int = 0               # states the agent visits per epoch labelled by the exhaustive search
+    label_fraction: float = 0.25         # share of every mini-batch drawn from those labels (margin loss only)
     # simulator and reward (SPEC 2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -118,6 +120,13 @@ class TrainConfig:
                 _bad(k, v, "a finite number >= 0")
         if (self.demo_scenarios or self.pretrain_updates) and self.learner != "fused":
             _bad("learner", self.learner, "'fused' when demonstrations are used (demo_scenarios > 0)")
+        if not isinstance(self.dagger_states, int) or isinstance(self.dagger_states, bool) or self.dagger_states < 0:
+            _bad("dagger_states", self.dagger_states, "an int >= 0")
+        if self.dagger_states and not self.demo_scenarios:
+            _bad("dagger_states", self.dagger_states, "0 unless demo_scenarios > 0")
+        if not (isinstance(self.label_fraction, (int, float)) and 0 <= self.label_fraction < 1
+                and self.label_fraction + self.demo_fraction < 1):
+            _bad("label_fraction", self.label_fraction, "in [0, 1) with label_fraction + demo_fraction < 1")
         if self.pretrain_updates and not self.demo_scenarios:
             _bad("pretrain_updates", self.pretrain_updates, "0 unless demo_scenarios > 0")
         if self.activation not in ("leaky_relu", "relu", "tanh"):

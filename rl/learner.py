@@ -171,7 +171,7 @@ class FusedLearner(_LossStats):
         """Loss and gradients of the Double DQN objective on one batch (no optimiser step)."""
         return self._loss_and_grads(torch.cat([obs, next_obs]), action, reward, terminated)
 
-    def _loss_and_grads(self, obs_both, action, reward, terminated, n_demo=0):
+    def _loss_and_grads(self, obs_both, action, reward, terminated, n_demo=0, td_weight=None):
         """As ``loss_and_grads`` with s and s' stacked in one (2b, obs_dim) tensor. The last
         ``n_demo`` rows are demonstrations: they add the large-margin loss of DQfD (Hester et
         al. 2018), demo_weight * mean(max_a [Q(s, a) + margin [a != a_E]] - Q(s, a_E))."""
@@ -192,6 +192,8 @@ class FusedLearner(_LossStats):
         a = action.unsqueeze(-1)
         q_sa = q.gather(-1, a)
         td = q_sa - y
+        if td_weight is not None:             # rows that carry a label but no transition: no TD term
+            td = td * td_weight
         loss = (td * td).mean()
         g = torch.zeros_like(q).scatter_(-1, a, td * (2.0 / td.shape[0]))
         if n_demo:
@@ -249,7 +251,7 @@ class FusedLearner(_LossStats):
         if self.demos is not None and self.n_demo:
             for _ in range(n):
                 self._apply(*self._loss_and_grads(*self._sample_with_demos(self.batch_size - self.n_demo),
-                                                  n_demo=self.n_demo))
+                                                  n_demo=self.n_demo, td_weight=self._td_weight))
             return
         for _ in range(n):
             x, act, rew, term = self._sample_stacked()
@@ -257,23 +259,50 @@ class FusedLearner(_LossStats):
 
     # -- demonstrations (DQfD-style): a fixed set of expert transitions, a share of every batch
     demos = None
-    n_demo = 0
+    n_demo = 0              # trailing rows of a batch with the margin loss: demo transitions + labels
+    n_demo_tr = 0
     demo_margin = 0.8
     demo_weight = 1.0
 
     def set_demos(self, demos: dict, *, fraction: float, margin: float, weight: float):
         """demos: tensors obs (N, d), action (N,), reward (N,), next_obs (N, d), terminated (N,)."""
         self.demos = {k: v.to(self.params[0].device) for k, v in demos.items()}
-        self.n_demo = max(1, round(fraction * self.batch_size)) if fraction > 0 else 0
+        self.n_demo_tr = max(1, round(fraction * self.batch_size)) if fraction > 0 else 0
+        self.n_demo = self.n_demo_tr + self.n_label
         self.demo_margin, self.demo_weight = float(margin), float(weight)
 
+    labels = None           # DAgger labels: states the agent visited, with the expert's action
+    n_label = 0
+    _td_weight = None
+
+    def add_labels(self, obs, action, *, fraction: float, cap: int = 200_000):
+        """Expert actions for states the agent visited (margin loss only, no TD); the newest cap kept."""
+        obs, action = obs.to(self.params[0].device), action.to(self.params[0].device)
+        if self.labels is not None:
+            obs = torch.cat([self.labels["obs"], obs])[-cap:]
+            action = torch.cat([self.labels["action"], action])[-cap:]
+        self.labels = {"obs": obs, "action": action}
+        if self.demos is None:
+            raise ValueError("add_labels needs demonstrations first (set_demos)")
+        self.n_label = max(1, round(fraction * self.batch_size)) if fraction > 0 else 0
+        self.n_demo = self.n_demo_tr + self.n_label
+        w = torch.ones(self.batch_size, 1, device=obs.device)
+        w[self.batch_size - self.n_label:] = 0.0
+        self._td_weight = w
+
     def _sample_with_demos(self, n_replay: int):
-        """[s; s'] (2b, d), a, r, terminated: n_replay rows from the replay, then the demo rows."""
+        """[s; s'] (2b, d), a, r, terminated: n_replay rows from the replay, then the demo rows
+        (transitions, then DAgger labels, which carry s' = s and no TD weight)."""
         d = self.demos
-        nd = self.batch_size - n_replay
+        nd = self.batch_size - n_replay - (self.n_label if self.labels is not None else 0)
         j = torch.randint(d["obs"].shape[0], (nd,), device=d["obs"].device)
         parts = [(d["obs"][j], d["action"][j], d["reward"][j].reshape(-1, 1), d["next_obs"][j],
                   d["terminated"][j].reshape(-1, 1))]
+        if self.labels is not None and self.n_label:
+            lab = self.labels
+            k = torch.randint(lab["obs"].shape[0], (self.n_label,), device=lab["obs"].device)
+            zero = torch.zeros(self.n_label, 1, device=lab["obs"].device)
+            parts.append((lab["obs"][k], lab["action"][k], zero, lab["obs"][k], zero + 1.0))
         if n_replay:
             obs, act, rew, nobs, term = self._views or self._storage_views()
             i = torch.randint(len(self.replay), (n_replay,), device=obs.device)
@@ -294,10 +323,17 @@ class FusedLearner(_LossStats):
         return self.target
 
     def state_dict(self):
-        return {"optim": self.optim.state_dict(), "target": [t.clone() for t in self.target]}
+        sd = {"optim": self.optim.state_dict(), "target": [t.clone() for t in self.target]}
+        if self.labels is not None:         # DAgger labels are run state (demonstrations are regenerated)
+            sd["labels"] = {**self.labels, "n_label": self.n_label}
+        return sd
 
     def load_state_dict(self, sd):
         self.optim.load_state_dict(sd["optim"])
         self._adam_state()
         for t, s in zip(self.target, sd["target"]):
             t.copy_(s)
+        if "labels" in sd:
+            lab = sd["labels"]
+            self.labels = None
+            self.add_labels(lab["obs"], lab["action"], fraction=lab["n_label"] / self.batch_size)

@@ -148,6 +148,8 @@ class Trainer:
             order = torch.randperm(env.n_scenarios, device=self.device)
         env.start_epoch(order)
         self.collector.reset()
+        snaps = []
+        p_snap = cfg.dagger_states / (cfg.train_scenarios * 170.0)    # ~170 decisions per episode
         steps = 0
         t_env = t_learn = 0.0
         t0 = time.perf_counter()
@@ -165,6 +167,9 @@ class Trainer:
                 self.learner.update(cfg.updates_per_step)
                 self.updates += cfg.updates_per_step
             self.learner.soft_update()
+            if cfg.dagger_states:           # states to label with the expert after the epoch
+                pick = env.sim.connected & (torch.rand(env.sim.batch_size, device=self.device) < p_snap)
+                snaps.append((env.sim.state[pick].clone(), env.sim.flags[pick].clone(), env.sim.obs[pick].clone()))
             steps += 1
             t2 = time.perf_counter()
             t_env += t1 - t0
@@ -172,7 +177,26 @@ class Trainer:
             if env.epoch_finished():
                 break
             t0 = time.perf_counter()
+        if snaps:
+            self._label(snaps)
         return steps, t_env, t_learn
+
+    def _label(self, snaps):
+        """DAgger: the exhaustive search's best constant offset from each snapshot state."""
+        from baselines.exhaustive import Exhaustive
+
+        t0 = time.perf_counter()
+        state, flags, obs = (torch.cat(x)[:self.cfg.dagger_states] for x in zip(*snaps))
+        n = state.shape[0]
+        if n:
+            sim = fe3lite.Simulator(n, self.cfg.sim, device=self.device)
+            sim.state.copy_(state)
+            sim.flags.copy_(flags)
+            sim.obs.copy_(obs)
+            action = Exhaustive().search(sim, torch.arange(n, device=self.device)).action
+            self.learner.add_labels(obs, action, fraction=self.cfg.label_fraction)
+        self.demo_info["labels"] = self.demo_info.get("labels", 0) + n
+        self.demo_info["label_s"] = self.demo_info.get("label_s", 0.0) + time.perf_counter() - t0
 
     def validate(self, policy=None, on_event=None):
         policy = policy or GreedyPolicy(self.qnet)
@@ -246,7 +270,9 @@ class Trainer:
         final["epochs"] = self.epoch
         if self.demo_info:
             final["demonstrations"] = self.demo_info
-        final["train_wall_s"] = sum(r["time/epoch_s"] for r in self.history)
+        # epochs (DAgger labelling included) + demonstrations + pretraining
+        final["train_wall_s"] = (sum(r["time/epoch_s"] for r in self.history) + self.demo_info.get("wall_s", 0.0)
+                                 + self.demo_info.get("pretrain_s", 0.0))
         if self.best is not None:
             final["best_epoch"] = self.best["epoch"]
             final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}

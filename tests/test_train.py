@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fe3lite.config import ConfigError
+from fe3lite.config import ConfigError, SimConfig
 from rl.config import TrainConfig, apply_overrides, preset
 from rl.train import Trainer
 
@@ -137,3 +137,20 @@ def test_training_runs_on_the_process_separated_simulator(tmp_path):
         for s in (remote.env.sim, remote.val_sim):
             s.close()
     assert _strip_times(remote.history) == _strip_times(local.history)
+
+
+def test_levers_demonstrations_pretraining_dagger_and_pool_run(tmp_path):
+    """A tiny run with every learning lever on: the mixed pool is sliced per epoch, the
+    exhaustive search's demonstrations and DAgger labels reach the learner, final.json says so."""
+
+    cfg = preset("tiny", epochs=2, train_mix="mixed", pool_scenarios=20, sim=SimConfig(), demo_scenarios=4,
+                 pretrain_updates=5, dagger_states=16)
+    t = Trainer(cfg, tmp_path / "levers", progress=False)
+    first = t.env.table.clone()
+    final = t.run()
+    assert t.learner.demos["obs"].shape[0] > 4 * 20            # whole episodes of the 4 demo scenarios
+    assert t.learner.labels is not None and 0 < t.learner.labels["obs"].shape[0] <= 2 * 16
+    assert not torch.equal(first, t.env.table)                 # epoch 2 flew the next slice of the pool
+    assert final["demonstrations"]["labels"] > 0 and final["train_wall_s"] > 0
+    with pytest.raises(ConfigError, match="dagger_states"):
+        preset("tiny", dagger_states=8)
