@@ -39,6 +39,8 @@ from fe3lite import atomic, evalsets, rollout, runtime  # noqa: E402
 from fe3lite.sim import Simulator  # noqa: E402
 from fe3lite.config import REWARDS, RewardConfig  # noqa: E402
 
+__all__ = ["audit_reward", "markdown", "thin_margin"]
+
 GAMMAS = {"paper": 0.99, "paper-km": 0.99, "energy": 0.99}   # the gamma each reward is trained with
 POLICIES = ("hold", "+5", "-5", "+15", "-15", "+45", "-45", "mvp", "exhaustive", "optimal")
 
@@ -135,15 +137,29 @@ def audit_reward(reward_name, policies, count, gamma, cheap_tolerance, device=No
             "scenarios": int(has.sum())}
 
 
+THIN_MARGIN = 0.05      # an unsafe policy within this share of the best return: the reward barely separates them
+
+
+def thin_margin(a) -> bool:
+    """The best safe policy out-returns every unsafe one by less than THIN_MARGIN of its return."""
+    best = max(m["return_mean"] for m in a["policies"].values())
+    return math.isfinite(a["margin_safe_over_unsafe"]) and a["margin_safe_over_unsafe"] < THIN_MARGIN * abs(best)
+
+
 def markdown(results, meta) -> str:
     lines = ["# Reward audit", "",
              f"Validation set: `paper_validation` ({meta['count']} scenarios). Return: discounted sum of the "
              "simulator's rewards over the episode (gamma per second of flight), mean over the scenarios. "
              f"A reward is **flagged** when its best fixed policy is not safe (100 % strict deconfliction) and "
-             f"cheap (mean ΔE_t within {100 * meta['cheap_tolerance']:.0f} % of the cheapest safe policy). "
+             f"cheap (mean ΔE_t within {100 * meta['cheap_tolerance']:.0f} % of the cheapest safe policy), "
+             f"and flagged for a thin margin when an unsafe policy returns within {100 * THIN_MARGIN:.0f} % of the "
+             "best safe one. "
              "Definitions and derivations: [docs/rewards.md](../rewards.md).", ""]
     for a in results:
         verdict = "**FLAGGED**: its best fixed policy is not the safe, cheap one" if a["flagged"] else "ok"
+        if not a["flagged"] and thin_margin(a):
+            verdict = ("**FLAGGED (thin margin)**: an unsafe policy returns within "
+                       f"{100 * THIN_MARGIN:.0f} % of the best")
         lines += [f"## `{a['reward']}` (gamma {a['gamma']}) — {verdict}", "",
                   f"Best fixed policy: `{a['best']}`. Scenarios on which the highest-return policy deconflicts "
                   f"within {100 * meta['cheap_tolerance']:.0f} % of that scenario's cheapest: "

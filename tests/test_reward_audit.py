@@ -28,7 +28,7 @@ def test_paper_reward_pays_an_nmac_almost_as_well_as_a_resolution(audit):
     assert p["hold"]["nmac"] == 4 and p["exhaustive"]["deconflicted_pct"] == 100.0
     # holding the route into the intruder returns more than the fastest escape, and within 0.1 of the best
     assert p["hold"]["return_mean"] > p["+45"]["return_mean"]
-    assert 0.0 < a["margin_safe_over_unsafe"] < 0.1
+    assert 0.0 < a["margin_safe_over_unsafe"] < 0.1 and audit.thin_margin(a)
 
 
 def test_paper_km_reward_ranks_the_fastest_escape_first(audit):
@@ -40,7 +40,8 @@ def test_paper_km_reward_ranks_the_fastest_escape_first(audit):
 def test_energy_reward_ranks_the_safe_cheap_manoeuvre_first(audit, tmp_path):
     a = _run(audit, "energy")
     p = a["policies"]
-    assert a["best"] == "exhaustive" and not a["flagged"] and a["per_scenario_good_pct"] == 100.0
+    assert a["best"] == "exhaustive" and not a["flagged"] and not audit.thin_margin(a)
+    assert a["per_scenario_good_pct"] == 100.0
     assert p["hold"]["return_mean"] < p["+45"]["return_mean"] < p["exhaustive"]["return_mean"] < 0.0
     md = audit.markdown([a], {"count": 4, "cheap_tolerance": 0.1, "wall_s": 1.0, "command": "test",
                               "machine": {"cpu": "cpu", "cores": 2}, "backend": "cpu"})
