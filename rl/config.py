@@ -186,11 +186,13 @@ PRESETS = {
                   eps_end=0.05, eps_anneal_transitions=2_000_000, replay_size=1_000_000, soft_update_zeta=0.95,
                   device="auto", sim=_quick_sim()),
     # the shipped model (models/default.pt): the energy reward, a 100k mixed training pool, DQfD-style
-    # demonstrations from the exhaustive search (pretraining + a quarter of every batch), then Double DQN
+    # demonstrations from the exhaustive search (pretraining + a quarter of every batch), DAgger labels
+    # (the exhaustive search from 4096 visited states per epoch, half of every batch), then Double DQN
     "default": dict(train_mix="mixed", pool_scenarios=100_000, train_scenarios=256, val_seed=3, val_side="both",
                     epochs=10, updates_per_step=8, lr=1e-4, eps_init=0.2, eps_end=0.02,
                     eps_anneal_transitions=200_000, replay_size=200_000, demo_scenarios=2000, demo_fraction=0.25,
-                    demo_margin=0.1, demo_weight=1.0, pretrain_updates=20_000, sim=SimConfig()),
+                    demo_margin=0.1, demo_weight=10.0, pretrain_updates=20_000, dagger_states=4096,
+                    label_fraction=0.5, sim=SimConfig()),
     "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
                  warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
 }
