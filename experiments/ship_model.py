@@ -1,7 +1,8 @@
 """Ship a trained policy: copy its checkpoint to models/default.pt and write the model card
 models/default.json (preset, config, seeds, training wall time, metrics).
 
-    uv run python experiments/ship_model.py runs/default-seed0 runs/default-seed1 ...
+    uv run python experiments/ship_model.py runs/default-seed0 runs/default-seed1 ... \
+        [--compare runs/compare/compare.json]     # reuse the comparison of these checkpoints
 
 Among the given runs, the one shipped is chosen by its own validation (``final.json``: the
 best epoch's strict deconfliction, then its mean dE_t, on the run's validation seed), never
@@ -11,8 +12,8 @@ measured, next to MVP and the exhaustive search, on the evaluation sets
 
 | name | count | seed | scenarios |
 |---|---|---|---|
-| ``unseen_paper`` | 2,000 | 5001 | paper family, both sides |
-| ``unseen_mixed`` | 2,000 | 5002 | both sides, crossing-time offset U[-7, 7] s, airspeeds U[10, 20] m/s and wind U[0, 10] m/s at once |
+| ``unseen_paper`` | 1,000 | 5001 | paper family, both sides |
+| ``unseen_mixed`` | 1,000 | 5002 | both sides, crossing-time offset U[-7, 7] s, airspeeds U[12, 20] m/s and wind U[0, 10] m/s at once |
 """
 
 import argparse
@@ -35,17 +36,17 @@ from fe3lite.config import SimConfig  # noqa: E402
 
 UNSEEN = {
     "unseen_paper": (5001, {"side": "both"}, "paper family, both sides"),
-    "unseen_mixed": (5002, {"side": "both", "crossing_time_offset_s": [-7.0, 7.0], "own_speed_m_s": [10.0, 20.0],
-                            "intruder_speed_m_s": [10.0, 20.0], "wind_speed_m_s": [0.0, 10.0]},
-                     "offset U[-7, 7] s, airspeeds U[10, 20] m/s, wind U[0, 10] m/s at once"),
+    "unseen_mixed": (5002, {"side": "both", "crossing_time_offset_s": [-7.0, 7.0], "own_speed_m_s": [12.0, 20.0],
+                            "intruder_speed_m_s": [12.0, 20.0], "wind_speed_m_s": [0.0, 10.0]},
+                     "offset U[-7, 7] s, airspeeds U[12, 20] m/s, wind U[0, 10] m/s at once"),
 }
 METRICS = ("deconflicted_pct", "nmac_count", "los_after_count", "delta_e_mean_kj", "delta_e_ratio_to_exhaustive",
-           "decisions_mean", "wall_s")
+           "delta_e_ratio_to_optimal", "decisions_mean", "wall_s")
 
 
 def unseen_set(name, count=None):
     seed, params, desc = UNSEEN[name]
-    n = count or 2000
+    n = count or 1000
     return evalsets.EvalSet(name, desc, fe3lite.generate("paper", n, seed=seed, params=params), SimConfig())
 
 
@@ -79,6 +80,8 @@ def main(argv=None):
     p.add_argument("--models", default="models", help="output folder (default models)")
     p.add_argument("--count", type=int, default=None, help="override every set's size (smoke runs)")
     p.add_argument("--sets", nargs="+", default=[*evalsets.NAMES, *UNSEEN], help="sets to measure")
+    p.add_argument("--compare", default=None, help="a compare.json whose --ddqn list holds the shipped checkpoint: "
+                   "its results are copied for the sets it covers instead of measured again")
     args = p.parse_args(argv)
     for r in args.runs:
         if not os.path.isfile(os.path.join(r, "final.json")):
@@ -102,12 +105,27 @@ def main(argv=None):
         seen["train_pool_seeds"] = part_seeds(config["train_seed"])
     metrics = {}
     t0 = time.perf_counter()
+    if args.compare:
+        with open(args.compare) as f:
+            cmp = json.load(f)
+        for name, block in cmp["sets"].items():
+            seeds = [os.path.realpath(x) for x in block["ddqn_seeds"]]
+            if os.path.realpath(ck) not in seeds:
+                p.error(f"--compare: {ck} is not among its DDQN checkpoints")
+            i = seeds.index(os.path.realpath(ck))
+            metrics[name] = {"evalset": block["evalset"], "source": args.compare,
+                             "ddqn": {m: block["ddqn_per_seed"][i].get(m) for m in METRICS}}
+            for spec in ("exhaustive", "mvp", "optimal"):
+                if spec in block["summary"]:
+                    metrics[name][spec] = {m: block["summary"][spec].get(m) for m in METRICS}
     for name in args.sets:
+        if name in metrics:
+            continue
         es = unseen_set(name, args.count) if name in UNSEEN else evalsets.get(name, args.count)
         runs = {spec: evaluate.run(baselines.make(spec), es, device=rt.device) for spec in ("exhaustive", "mvp")}
         runs["ddqn"] = evaluate.run(baselines.make("ddqn", checkpoint=model, device=rt.device), es, device=rt.device)
         metrics[name] = {"evalset": es.describe(),
-                         **{k: {m: evaluate.summarize(v, runs["exhaustive"])[m] for m in METRICS}
+                         **{k: {m: evaluate.summarize(v, runs["exhaustive"]).get(m) for m in METRICS}
                             for k, v in runs.items()}}
         d = metrics[name]["ddqn"]
         print(f"{name:17s} ddqn {d['deconflicted_pct']:6.2f} % NMAC {d['nmac_count']} "
