@@ -31,7 +31,7 @@ import torch
 
 import baselines
 from baselines import evaluate
-from fe3lite import atomic, evalsets, runtime
+from fe3lite import atomic, evalsets, rollout, runtime
 
 DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive", "optimal")
 
@@ -61,7 +61,11 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sets", nargs="+", default=list(evalsets.NAMES), metavar="SET",
                    help=f"evaluation sets (default: all): {', '.join(evalsets.NAMES)}")
-    p.add_argument("--resolvers", nargs="+", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
+    p.add_argument("--baselines-from", default=None, metavar="DIR",
+                   help="reuse the resolvers of an earlier compare.py output (its compare.json and outcomes_*.npz, "
+                        "same sets and counts): their rows are copied and they are the energy references; "
+                        "resolvers it holds are not run again")
+    p.add_argument("--resolvers", nargs="*", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
                    help="resolver specs (default: none mvp exhaustive optimal), e.g. mvp:margin=1.1")
     p.add_argument("--ddqn", nargs="+", default=[], metavar="PATH", help="DDQN checkpoints, one per training seed")
     p.add_argument("--count", type=int, default=None, help="override every set's size (first N scenarios)")
@@ -235,6 +239,34 @@ def plots(results, runs_by_set, out_dir):
     plt.close(fig)
 
 
+def _load_baselines(directory, set_name, es):
+    """(summary rows, {spec: Run}) of an earlier comparison on the same set. The Runs carry the
+    per-scenario outcomes (enough to be energy references); their end-of-episode path is not
+    saved, so they count every fly-out as valid (the exhaustive and optimal searches never pick
+    an invalid one)."""
+    with open(os.path.join(directory, "compare.json")) as f:
+        old = json.load(f)
+    if set_name not in old["sets"]:
+        raise SystemExit(f"--baselines-from {directory}: set {set_name!r} is not in its compare.json")
+    block = old["sets"][set_name]
+    if (block["evalset"]["count"], block["evalset"]["seed"]) != (len(es), es.scenarios.seed):
+        raise SystemExit(f"--baselines-from {directory}: set {set_name!r} differs (count/seed)")
+    arrays = np.load(os.path.join(directory, f"outcomes_{set_name}.npz"))
+    sc = es.scenarios
+    length = np.hypot(sc.column("own_xd") - sc.column("own_x0"), sc.column("own_yd") - sc.column("own_y0"))
+    rows, runs = {}, {}
+    for spec, row in block["summary"].items():
+        if spec == "ddqn":
+            continue
+        key = _safe_key(spec)
+        cols = {k.split("__", 1)[1]: arrays[k] for k in arrays.files if k.startswith(key + "__")}
+        nan = np.full(len(es), np.nan)
+        runs[spec] = evaluate.Run(spec, set_name, rollout.Outcomes(cols, True), row["wall_s"],
+                                  sc.labels["relative_heading_deg"].copy(), length, nan, nan, nan)
+        rows[spec] = {k: (math.nan if v is None else v) for k, v in row.items()}
+    return rows, runs, old["resolvers"]
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -250,6 +282,13 @@ def main(argv=None) -> dict:
         es = evalsets.get(set_name, args.count)
         t_set = time.perf_counter()
         runs = {}
+        old_rows = {}
+        if args.baselines_from:
+            old_rows, loaded, described = _load_baselines(args.baselines_from, set_name, es)
+            loaded = {k: v for k, v in loaded.items() if k not in specs}
+            old_rows = {k: v for k, v in old_rows.items() if k in loaded}
+            runs.update(loaded)
+            results["resolvers"].update({k: described[k] for k in loaded if k in described})
         for spec in specs:
             res = baselines.make(spec)
             results["resolvers"][spec] = res.describe()
@@ -261,10 +300,11 @@ def main(argv=None) -> dict:
             runs[f"ddqn[{i}]"] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
             _log(f"{set_name:17s} {'ddqn[' + str(i) + ']':28s} {runs[f'ddqn[{i}]'].wall_s:7.1f} s")
         wall_set = time.perf_counter() - t_set
-        ref = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "exhaustive"), None)
-        opt = next((runs[s] for s in specs if baselines.parse_spec(s)[0] == "optimal"), None)
+        every = [*old_rows, *specs]
+        ref = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "exhaustive"), None)
+        opt = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "optimal"), None)
         summary = {spec: evaluate.summarize(runs[spec], ref, opt) for spec in specs}
-        ordered = {s: summary[s] for s in args.resolvers}      # table rows in the order asked for
+        ordered = {**old_rows, **{s: summary[s] for s in args.resolvers}}   # table rows in the order asked for
         per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref, opt) for i in range(len(args.ddqn))]
         if per_seed:
             ordered["ddqn"] = evaluate.aggregate(per_seed)

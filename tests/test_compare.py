@@ -79,3 +79,20 @@ def test_compare_refuses_bad_arguments(tmp_path, compare, capsys):
         with pytest.raises(SystemExit):
             compare.parse_args(argv)
         assert msg in capsys.readouterr().err
+
+
+def test_baselines_from_an_earlier_comparison(tmp_path, compare):
+    """--baselines-from copies the earlier resolvers' rows and uses them as the DDQN's references."""
+    first = tmp_path / "base"
+    compare.main(["--sets", "paper_validation", "--count", "5", "--resolvers", "none", "exhaustive",
+                  "--out", str(first), "--no-plots"])
+    ckpts = _checkpoints(tmp_path, 2)
+    again = tmp_path / "again"
+    res = compare.main(["--sets", "paper_validation", "--count", "5", "--resolvers", "--baselines-from", str(first),
+                        "--out", str(again), "--ddqn", *ckpts, "--no-plots"])
+    old = json.loads((first / "compare.json").read_text())["sets"]["paper_validation"]["summary"]
+    new = res["sets"]["paper_validation"]["summary"]
+    assert list(new) == ["exhaustive", "none", "ddqn"] or list(new) == ["none", "exhaustive", "ddqn"]
+    assert new["exhaustive"]["delta_e_mean_kj"] == pytest.approx(old["exhaustive"]["delta_e_mean_kj"])
+    md = (again / "compare.md").read_text()
+    assert "| exhaustive |" in md and "| ddqn (2 seeds) |" in md
