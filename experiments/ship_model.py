@@ -80,6 +80,8 @@ def main(argv=None):
     p.add_argument("--models", default="models", help="output folder (default models)")
     p.add_argument("--count", type=int, default=None, help="override every set's size (smoke runs)")
     p.add_argument("--sets", nargs="+", default=[*evalsets.NAMES, *UNSEEN], help="sets to measure")
+    p.add_argument("--reuse-card", default=None, help="an earlier model card of the same checkpoint: its metrics "
+                   "are kept for the sets it covers")
     p.add_argument("--compare", default=None, help="a compare.json whose --ddqn list holds the shipped checkpoint: "
                    "its results are copied for the sets it covers instead of measured again")
     args = p.parse_args(argv)
@@ -118,6 +120,14 @@ def main(argv=None):
             for spec in ("exhaustive", "mvp", "optimal"):
                 if spec in block["summary"]:
                     metrics[name][spec] = {m: block["summary"][spec].get(m) for m in METRICS}
+    if args.reuse_card:                 # sets measured by an earlier call for the same checkpoint
+        with open(args.reuse_card) as f:
+            prev = json.load(f)
+        if prev.get("source_run") != os.path.basename(os.path.normpath(run)) or prev.get("checkpoint") != \
+                os.path.basename(ck):
+            p.error(f"--reuse-card: {args.reuse_card} describes another checkpoint")
+        for name, m in prev["metrics"].items():
+            metrics.setdefault(name, {**m, "source": args.reuse_card})
     for name in args.sets:
         if name in metrics:
             continue
