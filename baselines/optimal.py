@@ -163,8 +163,7 @@ class Optimal:
         """Per row, the index of the best candidate: least dE_t among the feasible, ties to the
         smaller delay, then the smaller |offset|, right before left; then the fall-backs."""
         inf = torch.full_like(de, math.inf)
-        # a lexicographic key: energy first; ties broken by (delay, |offset|, left) scaled below 1 ulp of
-        # the order of the candidates, so argmin over a stable order gives the tie-break
+        # candidates sorted by (delay, |offset|, left); argmin over that order returns the first of equal energies
         tie = (delay_steps * 4 * (center + 1) + (offset_k - center).abs() * 2 + (offset_k < center)).double()
         order = tie.argsort(dim=1, stable=True)
 
