@@ -23,13 +23,13 @@ PARAMS = Layout([
         "eta_e",
         # reward
         "w_energy", "w_progress", "terminal_base", "w_late", "late_threshold", "w_extra_energy",
-        "w_nmac", "energy_unit", "distance_unit",
+        "w_nmac", "energy_unit", "distance_unit", "w_energy_to_go",
     )
 ])
 P = PARAMS.idx
 POWER_NAMES = PARAMS.names[P.mass:P.eta_e + 1]   # the entries of ``power_values``
 OFFSET_TABLE = len(PARAMS)          # cos of offset k at OFFSET_TABLE + 2k, sin at OFFSET_TABLE + 2k + 1
-MAX_ACTIONS = 181
+MAX_ACTIONS = 1801       # 45 deg in 0.05 deg steps, each side (the optimal resolver's grid)
 
 # numerical thresholds shared by the kernels and their NumPy twin (``reference.py``)
 EPS_V2 = 1e-6        # |v|^2 below this (m^2/s^2): treated as non-converging / not moving
@@ -67,18 +67,19 @@ def pack(cfg: SimConfig) -> np.ndarray:
         "broadcast_range": cfg.broadcast_range_m, "lookahead": cfg.lookahead_s,
         "resolve_radius": cfg.nmac_radius_m * (1 + cfg.resolution_margin),
         "agent_time_limit": cfg.agent_time_limit_s, "sim_time_limit": cfg.sim_time_limit_s,
-        "n_actions": cfg.n_actions, "center_action": cfg.max_offset_deg // cfg.offset_step_deg,
+        "n_actions": cfg.n_actions, "center_action": cfg.center_action,
         "offset_step_deg": cfg.offset_step_deg,
         **power_values(cfg.power),
         "w_energy": rc.w_energy, "w_progress": rc.w_progress, "terminal_base": rc.terminal_base,
         "w_late": rc.w_late, "late_threshold": rc.late_threshold_s, "w_extra_energy": rc.w_extra_energy,
         "w_nmac": rc.w_nmac, "energy_unit": rc.energy_unit_j, "distance_unit": rc.distance_unit_m,
+        "w_energy_to_go": rc.w_energy_to_go,
     }
     out = np.zeros(OFFSET_TABLE + 2 * MAX_ACTIONS, dtype=np.float64)
     for name, v in values.items():
         out[PARAMS.index(name)] = v
     # offsets symmetric by construction: the table for -k is the exact mirror of +k
-    half = cfg.max_offset_deg // cfg.offset_step_deg
+    half = cfg.center_action
     for k in range(cfg.n_actions):
         off = math.radians(abs(k - half) * cfg.offset_step_deg)
         out[OFFSET_TABLE + 2 * k] = math.cos(off)

@@ -75,7 +75,10 @@ def _evaluate(args) -> int:
         raise CheckpointError(f"{args.checkpoint}: the network has {ck['net']['n_actions']} actions, its simulator "
                               f"config {sim_cfg.n_actions} (max_offset_deg={sim_cfg.max_offset_deg}, "
                               f"offset_step_deg={sim_cfg.offset_step_deg})")
-    run_dir = Path(args.checkpoint).resolve().parent.parent
+    ck_path = Path(args.checkpoint).resolve()
+    # runs/<name>/checkpoints/x.pt -> runs/<name>/eval.json; any other checkpoint (models/default.pt)
+    # -> runs/eval-<stem>/eval.json
+    run_dir = ck_path.parent.parent if ck_path.parent.name == "checkpoints" else Path("runs") / f"eval-{ck_path.stem}"
     out = cli.output_file(Path(args.out) if args.out else run_dir / "eval.json", "--out")
     log_path = None if args.no_log else cli.output_file(Path(args.log) if args.log else out.with_suffix(".mcap"),
                                                         "--log")
