@@ -14,13 +14,12 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 import taichi as ti
 
 from .layout import FLAGS, OBS, STATE, F, Phase, S
-from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, TIME_EPS_S, P
+from .params import EPS_DIST_M, EPS_V2, OBS_BOUNDS, OFFSET_TABLE, TIME_EPS_S, P
 from .power import DRAG_PASSES, NEWTON_ITERATIONS
 
 vec2 = ti.math.vec2
 INF = ti.math.inf
-OBS_LO = [c.low for c in OBS.columns]
-OBS_HI = [c.high for c in OBS.columns]
+N_OBS = len(OBS)
 N_STATE = len(STATE)
 N_FLAGS = len(FLAGS)
 
@@ -365,8 +364,9 @@ def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.temp
 
 
 @ti.func
-def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
-    """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled."""
+def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
+    """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled
+    by the configured bounds (params.OBS_BOUNDS)."""
     u = vec2(state[i, S.route_ux], state[i, S.route_uy])
     n = vec2(u[1], -u[0])
     mir = state[i, S.mirror]
@@ -386,15 +386,16 @@ def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
         mir * rel.dot(n), rel.dot(u),
         mir * relv.dot(n), relv.dot(u),
     ])
-    for k in ti.static(range(len(OBS_LO))):
-        x = 2.0 * (feats[k] - OBS_LO[k]) / (OBS_HI[k] - OBS_LO[k]) - 1.0
+    for k in ti.static(range(N_OBS)):
+        lo = prm[OBS_BOUNDS + 2 * k]
+        x = 2.0 * (feats[k] - lo) / (prm[OBS_BOUNDS + 2 * k + 1] - lo) - 1.0
         obs[i, k] = ti.min(ti.max(x, -1.0), 1.0)
 
 
 @ti.func
 def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_row(prm, state, flags, i)
-    write_obs(state, obs, i, t_cpa, vo, vi)
+    write_obs(prm, state, obs, i, t_cpa, vo, vi)
     return conflict, vi
 
 

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from . import units
+from .layout import OBS
 
 
 class ConfigError(ValueError):
@@ -114,8 +115,12 @@ class SimConfig:
     offset_step_deg: int = 1
     power: PowerConfig = field(default_factory=PowerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    # observation scaling: {column: [low, high]} replaces layout.OBS bounds (docs/simulator.md), e.g.
+    # {"rel_x": [-6000, 6000], "rel_y": [-6000, 6000]} to cover the 6000 m broadcast range
+    obs_bounds: tuple = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "obs_bounds", _obs_bounds(self.obs_bounds))
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")
@@ -146,8 +151,37 @@ class SimConfig:
         """Heading offset (deg, positive = right/clockwise) of an action index."""
         return (action_index - self.max_offset_deg // self.offset_step_deg) * self.offset_step_deg
 
+    def observation_bounds(self) -> list:
+        """(low, high) of every observation column, layout.OBS order, with obs_bounds applied."""
+        over = dict(self.obs_bounds)
+        return [over.get(c.name, (c.low, c.high)) for c in OBS.columns]
+
     def replace(self, **changes) -> "SimConfig":
         return dataclasses.replace(self, **changes)
+
+
+def _obs_bounds(value) -> tuple:
+    """obs_bounds as a sorted tuple of (column, (low, high)); accepts a mapping or pairs."""
+    name = "SimConfig.obs_bounds"
+    allowed = "a mapping of observation columns to [low, high], e.g. {'rel_y': [-6000, 6000]}"
+    if isinstance(value, dict):
+        items = list(value.items())
+    elif isinstance(value, (list, tuple)) and all(isinstance(x, (list, tuple)) and len(x) == 2 for x in value):
+        items = [tuple(x) for x in value]
+    else:
+        raise ConfigError(f"{name}={value!r} is invalid: must be {allowed}")
+    out = {}
+    for col, pair in items:
+        if col not in OBS.names:
+            raise ConfigError(f"{name}: {col!r} is not an observation column; columns: {list(OBS.names)}")
+        ok = (isinstance(pair, (list, tuple)) and len(pair) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pair))
+        if not ok or not pair[0] < pair[1]:
+            raise ConfigError(f"{name}[{col!r}]={pair!r} is invalid: must be [low, high], finite, low < high")
+        if col in out:
+            raise ConfigError(f"{name}: {col!r} is given twice")
+        out[col] = (float(pair[0]), float(pair[1]))
+    return tuple(sorted(out.items()))
 
 
 def to_dict(cfg) -> dict:

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from .config import SimConfig
-from .layout import Column, Layout
+from .layout import OBS, Column, Layout
 
 PARAMS = Layout([
     Column(n, "", "") for n in (
@@ -30,6 +30,8 @@ P = PARAMS.idx
 POWER_NAMES = PARAMS.names[P.mass:P.eta_e + 1]   # the entries of ``power_values``
 OFFSET_TABLE = len(PARAMS)          # cos of offset k at OFFSET_TABLE + 2k, sin at OFFSET_TABLE + 2k + 1
 MAX_ACTIONS = 181
+OBS_BOUNDS = OFFSET_TABLE + 2 * MAX_ACTIONS   # low of observation column k at OBS_BOUNDS + 2k, high at + 2k + 1
+N_PARAMS = OBS_BOUNDS + 2 * len(OBS)
 
 # numerical thresholds shared by the kernels and their NumPy twin (``reference.py``)
 EPS_V2 = 1e-6        # |v|^2 below this (m^2/s^2): treated as non-converging / not moving
@@ -74,7 +76,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
         "w_late": rc.w_late, "late_threshold": rc.late_threshold_s, "w_extra_energy": rc.w_extra_energy,
         "w_nmac": rc.w_nmac, "energy_unit": rc.energy_unit_j, "distance_unit": rc.distance_unit_m,
     }
-    out = np.zeros(OFFSET_TABLE + 2 * MAX_ACTIONS, dtype=np.float64)
+    out = np.zeros(N_PARAMS, dtype=np.float64)
     for name, v in values.items():
         out[PARAMS.index(name)] = v
     # offsets symmetric by construction: the table for -k is the exact mirror of +k
@@ -83,4 +85,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
         off = math.radians(abs(k - half) * cfg.offset_step_deg)
         out[OFFSET_TABLE + 2 * k] = math.cos(off)
         out[OFFSET_TABLE + 2 * k + 1] = math.copysign(math.sin(off), k - half) if k != half else 0.0
+    for k, (lo, hi) in enumerate(cfg.observation_bounds()):
+        out[OBS_BOUNDS + 2 * k] = lo
+        out[OBS_BOUNDS + 2 * k + 1] = hi
     return out

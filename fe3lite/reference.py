@@ -24,7 +24,7 @@ import numpy as np
 
 from .config import SimConfig
 from .layout import FLAGS, OBS, OBS_DIM, SCENARIO, STATE, F, Phase, S, buffer_column
-from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, POWER_NAMES, TIME_EPS_S, P, pack
+from .params import EPS_DIST_M, EPS_V2, OBS_BOUNDS, OFFSET_TABLE, POWER_NAMES, TIME_EPS_S, P, pack
 from .power import power_parts_from_values
 from .scenarios import ScenarioSet, validate_table
 from .units import NMAC_HEIGHT_M
@@ -357,18 +357,21 @@ def observation_features(st, t_cpa, vo, vi):
     ])
 
 
-def scale_observation(feats):
-    """Scale Table-2 features to [-1, 1] by their bounds, clipped (works on any leading shape)."""
-    return np.clip(2.0 * (feats - OBS_LO) / (OBS_HI - OBS_LO) - 1.0, -1.0, 1.0)
+def scale_observation(feats, prm=None):
+    """Scale Table-2 features to [-1, 1] by their bounds, clipped (works on any leading shape);
+    the bounds of the parameter vector ``prm`` (params.OBS_BOUNDS), else layout.OBS's."""
+    lo, hi = (OBS_LO, OBS_HI) if prm is None else (prm[OBS_BOUNDS:OBS_BOUNDS + 2 * OBS_DIM:2],
+                                                     prm[OBS_BOUNDS + 1:OBS_BOUNDS + 2 * OBS_DIM:2])
+    return np.clip(2.0 * (feats - lo) / (hi - lo) - 1.0, -1.0, 1.0)
 
 
-def write_obs(st, ob, t_cpa, vo, vi):
-    ob[:] = scale_observation(observation_features(st, t_cpa, vo, vi))
+def write_obs(prm, st, ob, t_cpa, vo, vi):
+    ob[:] = scale_observation(observation_features(st, t_cpa, vo, vi), prm)
 
 
 def finish_detection(prm, st, fl, ob):
     conflict, t_cpa, vo, vi = detect_row(prm, st, fl)
-    write_obs(st, ob, t_cpa, vo, vi)
+    write_obs(prm, st, ob, t_cpa, vo, vi)
     return conflict, vi
 
 

@@ -157,7 +157,9 @@ class Trainer:
         return rollout.run(self.val_sim, self.val_set, policy, flyout=self.cfg.validate_with_flyout,
                            on_event=on_event)
 
-    def run(self):
+    def run(self, on_epoch=None):
+        """Train to ``cfg.epochs``; ``on_epoch(trainer, row)`` is called after each epoch's metrics
+        and checkpoint are written (a sweep reports from it)."""
         cfg = self.cfg
         from tqdm.auto import tqdm
 
@@ -193,6 +195,8 @@ class Trainer:
             bar.update(1)
             bar.set_postfix(val=f"{val_m['deconflicted_pct']:.0f}%", train=f"{train_m['deconflicted_pct']:.0f}%",
                             eps=f"{float(self.egreedy.eps):.2f}")
+            if on_epoch is not None:
+                on_epoch(self, row)
         bar.close()
         final = self.finish()
         self.tb.close()
@@ -312,6 +316,6 @@ def first_scenario_tracks(val_set, cfg, policy, device) -> dict:
             "own_start": val_set.table[0, 0:2], "intr_start": val_set.table[0, 6:8]}
 
 
-def train(cfg: TrainConfig, out_dir=None, *, resume=False, progress=True) -> dict:
+def train(cfg: TrainConfig, out_dir=None, *, resume=False, progress=True, on_epoch=None) -> dict:
     out_dir = Path(out_dir) if out_dir is not None else Path("runs") / cfg.run_name
-    return Trainer(cfg, out_dir, resume=resume, progress=progress).run()
+    return Trainer(cfg, out_dir, resume=resume, progress=progress).run(on_epoch=on_epoch)

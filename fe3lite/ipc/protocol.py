@@ -15,7 +15,7 @@ import struct
 from dataclasses import dataclass
 
 from ..layout import FLAGS, OBS, SCENARIO, STATE
-from ..params import MAX_ACTIONS, OFFSET_TABLE, PARAMS
+from ..params import N_PARAMS, OBS_BOUNDS, OFFSET_TABLE, PARAMS
 
 VERSION = 1
 MAGIC = 0x50334546                      # bytes 'F' 'E' '3' 'P' on the (little-endian) wire
@@ -168,7 +168,6 @@ def single_int(fields, key: str, where: str, low: int = 0) -> int:
 
 # ---------------------------------------------------------------- buffer table -------
 DTYPES = {"float32": 4, "int32": 4, "int64": 8, "uint8": 1}
-N_PARAMS = OFFSET_TABLE + 2 * MAX_ACTIONS
 
 
 @dataclass(frozen=True)
@@ -208,7 +207,7 @@ def buffer_table(batch_size: int) -> tuple:
     specs = [
         ("params", "float32", (N_PARAMS,), PARAMS.names,
          f"simulator parameter vector (fe3lite.params; entries {OFFSET_TABLE}.. are the cos/sin "
-         "table of the heading offsets); written by the simulator"),
+         f"table of the heading offsets, {OBS_BOUNDS}.. the observation bounds); written by the simulator"),
         ("state", "float32", (b, len(STATE)), STATE.names, "per-scenario state (layout.STATE)"),
         ("flags", "int32", (b, len(FLAGS)), FLAGS.names, "per-scenario flags (layout.FLAGS)"),
         ("obs", "float32", (b, len(OBS)), OBS.names, "observation, scaled to [-1, 1] (layout.OBS)"),
