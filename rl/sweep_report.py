@@ -124,7 +124,7 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
         n = len(space.params)
         ncol = min(n, 4)
         nrow = math.ceil(n / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 3.0 * nrow), squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(max(3.6 * ncol, 7.0), 3.0 * nrow + 0.6), squeeze=False)
         for ax, p in zip(axes.flat, space.params):
             rs = _param_rows(space, rows, p.key)
             xs_raw = [r[f"param:{p.key}"] for r in rs]
@@ -144,7 +144,7 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
                         ax.errorbar(i, sel.mean(), yerr=sd, fmt="_", color="k", ms=16, capsize=4, zorder=3)
                 ax.set_xticks(range(len(labels)))
                 ax.set_xticklabels(labels, rotation=30 if max(map(len, labels)) > 5 else 0, fontsize=7)
-                jitter = np.linspace(-0.12, 0.12, max(len(seeds), 1))
+                jitter = np.linspace(-0.12, 0.12, len(seeds)) if len(seeds) > 1 else np.zeros(1)
                 xs = xs + np.array([jitter[seeds.index(r["seed"])] for r in rs])
             else:
                 xs = np.array([float(v) for v in xs_raw])
@@ -168,7 +168,7 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
         handles.append(plt.Line2D([], [], marker="_", ls="", color="k", ms=12, label="mean ± std over seeds"))
         fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
         fig.suptitle(f"{space.name}: {label} on {where}", fontsize=10)
-        fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+        fig.tight_layout(rect=(0, 0.6 / (3.0 * nrow + 0.6), 1, 0.95))
         path = out_dir / f"sensitivity_{metric}.png"
         with atomic_file(path, "wb") as fh:
             fig.savefig(fh, format="png", dpi=110)

@@ -100,16 +100,31 @@ class Space:
         return cfg if seed is None else dataclasses.replace(cfg, seed=seed)
 
     def config(self, params: dict, seed: int, name: str = "") -> TrainConfig:
-        """The TrainConfig of one trial: the base, the point's values, the seed."""
-        pairs = list(self.fixed) + [f"{k}={override_text(v)}" for k, v in params.items()]
+        """The TrainConfig of one trial: the base, the point's values, the seed.
+
+        Values are applied parents first (``sim.reward=energy`` before ``sim.reward.w_nmac``);
+        in a one-at-a-time design only the values that differ from the base are applied, so a
+        point that switches to another named reward keeps that reward's own weights."""
+        items = sorted(params.items(), key=lambda kv: kv[0].count("."))
+        if self.design == "one_at_a_time":
+            items = [(k, v) for k, v in items if self.changes(k, v)]
+        pairs = list(self.fixed) + [f"{k}={override_text(v)}" for k, v in items]
         pairs += [f"seed={seed}", f"name={name}"]
         return apply_overrides(preset(self.preset), pairs)
 
     def base_value(self, key: str):
+        """The base config's value of a --set key (a nested config by its name, e.g. the reward's)."""
         d = self.base().to_dict()
         for p in key.split("."):
             d = d[p]
+        if isinstance(d, dict) and "name" in d:
+            return d["name"]
         return d
+
+    def changes(self, key: str, value) -> bool:
+        """Whether setting ``key`` to ``value`` changes the base config."""
+        base = self.base()
+        return apply_overrides(base, [f"{key}={override_text(value)}"]).to_dict() != base.to_dict()
 
     # ---------------------------------------------------------------- points -
     def points(self) -> list:
@@ -121,7 +136,7 @@ class Space:
             pts = [(None, dict(base))]
             for p in self.params:
                 for v in p.values:
-                    if not _same(v, base[p.key]):
+                    if self.changes(p.key, v):
                         pts.append((p.key, {**base, p.key: v}))
         else:
             rng = np.random.default_rng(self.search_seed)
