@@ -114,12 +114,7 @@ class Space:
 
     def base_value(self, key: str):
         """The base config's value of a --set key (a nested config by its name, e.g. the reward's)."""
-        d = self.base().to_dict()
-        for p in key.split("."):
-            d = d[p]
-        if isinstance(d, dict) and "name" in d:
-            return d["name"]
-        return d
+        return value_in(self.base(), key)
 
     def changes(self, key: str, value) -> bool:
         """Whether setting ``key`` to ``value`` changes the base config."""
@@ -137,7 +132,10 @@ class Space:
             for p in self.params:
                 for v in p.values:
                     if self.changes(p.key, v):
-                        pts.append((p.key, {**base, p.key: v}))
+                        # the other keys as the trial's config has them (another named reward
+                        # brings its own weights)
+                        cfg = apply_overrides(self.base(), [f"{p.key}={override_text(v)}"])
+                        pts.append((p.key, {**{k: value_in(cfg, k) for k in base}, p.key: v}))
         else:
             rng = np.random.default_rng(self.search_seed)
             grid = [p for p in self.params if p.kind == "grid"]
@@ -153,6 +151,16 @@ class Space:
     def trials(self) -> list:
         """Every (point, seed) of the basic search, in order."""
         return [{**pt, "seed": s} for pt in self.points() for s in self.seeds]
+
+
+def value_in(cfg: TrainConfig, key: str):
+    """A config's value of a --set key (a nested config by its name, e.g. the reward's)."""
+    d = cfg.to_dict()
+    for p in key.split("."):
+        d = d[p]
+    if isinstance(d, dict) and "name" in d:
+        return d["name"]
+    return d
 
 
 def _same(a, b) -> bool:

@@ -59,11 +59,21 @@ def references(space: Space) -> dict:
     return {"validation": val, "test": test}
 
 
+ENERGY_WEIGHT_PP = 10.0     # score: strict success (pp) minus this many pp per unit of ΔE_t ratio above 1
+
+
 def summary(run, reference, prefix: str) -> dict:
+    """``<prefix>/*`` metrics of a run against the exhaustive reference on the same scenarios, and
+    ``<prefix>/score`` = strict success % - 10 x (ΔE_t / exhaustive - 1): one number for ASHA
+    that ranks success first (a 1 pp success gap outweighs 0.1 of energy ratio)."""
     from baselines import evaluate
 
     s = evaluate.summarize(run, reference)
-    return {f"{prefix}/{k}": float(s[k]) for k in VAL_KEYS}
+    out = {f"{prefix}/{k}": float(s[k]) for k in VAL_KEYS}
+    ratio = out[f"{prefix}/delta_e_ratio_to_exhaustive"]
+    out[f"{prefix}/score"] = out[f"{prefix}/deconflicted_pct"] - (
+        ENERGY_WEIGHT_PP * (ratio - 1.0) if math.isfinite(ratio) else 0.0)
+    return out
 
 
 def run_trial(config: dict, *, space: Space, refs: dict, sweep_dir: str):
