@@ -7,7 +7,8 @@ The observation (docs/simulator.md) scales each quantity to [-1, 1] by its bound
 A feature clipped in many first observations tells the agent nothing there. For each set
 (the training scenarios of the config, its validation set, the first ``--count`` of test_10k),
 every scenario is reset to its first detection and the fraction of connected rows whose
-scaled value is at -1 or +1 is reported per column, with the raw range seen. Prints a
+raw value lies beyond the low or the high bound (so that it is clipped to -1 or +1) is
+reported per column, with the raw range seen. Prints a
 Markdown table and, last, one JSON line.
 """
 
@@ -67,8 +68,11 @@ def main(argv=None):
     print("|---|---|" + "---|" * len(names))
     for label, sc in sets.items():
         obs, raw = first_observations(sc, cfg.sim)
-        low = (obs <= -1.0).mean(axis=0)
-        high = (obs >= 1.0).mean(axis=0)
+        lo, hi = np.array(bounds).T
+        # beyond the bound (a value exactly at it, e.g. sim_time 0 at the first instant, is kept)
+        low = (raw < lo - 0.5).mean(axis=0)
+        high = (raw > hi + 0.5).mean(axis=0)
+        assert np.all(obs[raw < lo - 0.5] == -1.0) and np.all(obs[raw > hi + 0.5] == 1.0)
         cells = [f"{100 * lo:.0f} / {100 * hi:.0f}" for lo, hi in zip(low, high)]
         print(f"| {label} | {len(obs)} | " + " | ".join(cells) + " |")
         result["sets"][label] = {
@@ -78,7 +82,7 @@ def main(argv=None):
             "raw_min": dict(zip(names, raw.min(axis=0).round(1).tolist())),
             "raw_max": dict(zip(names, raw.max(axis=0).round(1).tolist())),
         }
-    print("\ncells: % of first observations clipped at -1 / at +1; bounds: "
+    print("\ncells: % of first observations beyond the low / high bound (clipped to -1 / +1); bounds: "
           + ", ".join(f"{n} [{lo:g}, {hi:g}]" for n, (lo, hi) in zip(names, bounds)))
     for label, r in result["sets"].items():
         print(f"raw range on {label}: " + ", ".join(f"{n} [{r['raw_min'][n]:g}, {r['raw_max'][n]:g}]" for n in names))

@@ -89,6 +89,8 @@ def init_ray(args):
         # hook would package the working tree and start each worker through uv
         os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    # Ray renices its workers by +15; trials then keep the niceness the sweep was started with
+    os.environ.setdefault("RAY_worker_niceness", "0")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     import ray
 
@@ -116,13 +118,24 @@ def load_references(space, sweep_dir: Path, resume: bool):
     return refs
 
 
+def _params_json(path) -> dict:
+    try:
+        return json.loads((Path(path) / "params.json").read_text())
+    except (OSError, TypeError, ValueError):
+        return {}
+
+
 def trial_rows(space, results, max_epochs: int) -> list:
     from rl.sweep_trial import trial_identity, trial_name
 
     points = {pt["point"]: pt for pt in space.points()}
+    # an interrupted fit leaves trials that ASHA did not stop short of max_epochs: "incomplete"
+    interrupted = results.num_terminated + results.num_errors < len(results)
     rows, seen = [], {}
     for res in results:
-        cfg = res.config or {}
+        cfg = res.config or _params_json(res.path)
+        if not cfg:               # never started (interrupted before it): nothing to report
+            continue
         point, seed, params = trial_identity(cfg, space)
         if point is None:           # Optuna: one point per distinct suggestion
             key = json.dumps(params, sort_keys=True, default=str)
@@ -132,7 +145,8 @@ def trial_rows(space, results, max_epochs: int) -> list:
             name = trial_name(point, seed)
         m = res.metrics or {}
         epochs = int(m.get("epoch") or 0)
-        status = "error" if res.error else ("finished" if epochs >= max_epochs else "stopped")
+        status = ("error" if res.error else "finished" if epochs >= max_epochs
+                  else "incomplete" if interrupted else "stopped")
         row = {"trial": name, "point": point, "seed": seed, "status": status, "epochs": epochs,
                "varied": points[point]["varied"] if point in points and space.design == "one_at_a_time" else "",
                **{f"param:{k}": v for k, v in params.items()}}
@@ -225,7 +239,7 @@ def main(argv=None):
     resources = ray.cluster_resources()
     ray.shutdown()
 
-    counts = {s: sum(r["status"] == s for r in rows) for s in ("finished", "stopped", "error")}
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("finished", "stopped", "incomplete", "error")}
     info = {
         "space": space.path, "name": space.name, "search": args.search, "design": space.design,
         "address": args.address or "local", "cluster_cpus": resources.get("CPU"),
@@ -241,7 +255,9 @@ def main(argv=None):
     write_json(sweep_dir / "sweep.json", info)
     print(json.dumps({"sweep": str(sweep_dir), "trials": len(rows), **counts, "wall_s": round(info["wall_s"]["total"], 1),
                       "results": str(sweep_dir / "results.csv"), "figures": [str(f) for f in figures]}))
-    return 1 if counts["error"] else 0
+    if counts["incomplete"] or len(rows) < len(results):
+        print(f"the sweep was interrupted: continue it with --resume", file=sys.stderr)
+    return 1 if counts["error"] or counts["incomplete"] else 0
 
 
 if __name__ == "__main__":
