@@ -51,6 +51,8 @@ def parse_args(argv=None):
     p.add_argument("--cpus", type=int, default=None, help="CPUs of the local Ray (default: all of this machine)")
     p.add_argument("--no-test", action="store_true", help="skip the held-out test evaluation")
     p.add_argument("--quiet", action="store_true", help="no Tune progress table")
+    p.add_argument("--report", action="store_true",
+                   help="only rebuild points.csv, summary.md and the figures from the sweep's results.csv")
     args = p.parse_args(argv)
     if args.cpus is not None and args.cpus < 1:
         p.error(f"--cpus={args.cpus} is invalid: must be >= 1")
@@ -177,6 +179,29 @@ def test_phase(space, rows, sweep_dir: Path, reference) -> float:
     return time.perf_counter() - t0
 
 
+def write_report(space, rows, sweep_dir: Path) -> list:
+    from fe3lite.atomic import write_text
+    from rl import sweep_report
+
+    summary = sweep_report.point_summary(space, rows)
+    sweep_report.write_csv(summary, sweep_dir / "points.csv")
+    write_text(sweep_dir / "summary.md", sweep_report.summary_markdown(space, summary))
+    return sweep_report.sensitivity_figures(space, rows, sweep_dir)
+
+
+def report_only(space, sweep_dir: Path) -> int:
+    from rl import sweep_report
+
+    path = sweep_dir / "results.csv"
+    if not path.exists():
+        print(f"error: --report: {path} does not exist (run the sweep first)", file=sys.stderr)
+        return 2
+    rows = sweep_report.read_csv(space, path)
+    figures = write_report(space, rows, sweep_dir)
+    print(json.dumps({"sweep": str(sweep_dir), "trials": len(rows), "figures": [str(f) for f in figures]}))
+    return 0
+
+
 def main(argv=None):
     args = parse_args(argv)
     try:
@@ -187,6 +212,8 @@ def main(argv=None):
         return 2
     sweep_dir = (Path(args.out) / space.name).resolve()
     tune_dir = sweep_dir / "tune"
+    if args.report:
+        return report_only(space, sweep_dir)
     if args.resume and not tune_dir.exists():
         print(f"error: --resume: {sweep_dir} holds no sweep to resume", file=sys.stderr)
         return 2
@@ -232,10 +259,7 @@ def main(argv=None):
     rows = trial_rows(space, results, max_epochs)
     t_test = 0.0 if args.no_test else test_phase(space, rows, sweep_dir, refs["test"])
     sweep_report.write_csv(rows, sweep_dir / "results.csv")
-    summary = sweep_report.point_summary(space, rows)
-    sweep_report.write_csv(summary, sweep_dir / "points.csv")
-    write_text(sweep_dir / "summary.md", sweep_report.summary_markdown(space, summary))
-    figures = sweep_report.sensitivity_figures(space, rows, sweep_dir)
+    figures = write_report(space, rows, sweep_dir)
     resources = ray.cluster_resources()
     ray.shutdown()
 

@@ -4,7 +4,8 @@
 ``param:<key>``, the last reported ``val/*`` metrics and the held-out ``test/*`` metrics).
 ``points.csv`` / ``summary.md``: per point, mean and sample std over its seeds.
 ``sensitivity_<metric>.png``: for each parameter, the metric against its value: one marker per
-trial (hollow where ASHA stopped it early), mean and spread over seeds per value.
+trial (hollow where ASHA stopped it early, a cross where the sweep was interrupted before the
+trial ended), mean and spread over seeds per value (trials that ran to their end only).
 All files are written atomically (``fe3lite.atomic``); NaN is written as an empty cell.
 """
 
@@ -12,6 +13,7 @@ import csv
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ from .sweep_space import Space
 
 # (metric, axis label) of the sensitivity figures; the test metric when the test set was flown
 PLOT_METRICS = (("deconflicted_pct", "strict success (%)"), ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive"))
+COUNTED = ("finished", "stopped")    # trials that ran to their end; "incomplete" (interrupted) and "error" are not
 SUMMARY_METRICS = ("deconflicted_pct", "delta_e_ratio_to_exhaustive", "nmac_count", "los_after_count")
 
 
@@ -54,6 +57,31 @@ def write_csv(rows: list, path):
     write_text(path, buf.getvalue())
 
 
+def read_csv(space: Space, path) -> list:
+    """Rows of a results.csv, numbers as numbers; the swept values of a basic-search point are
+    taken from the space (exact types), others parsed as JSON where they parse."""
+    points = {pt["point"]: pt for pt in space.points()}
+    rows = []
+    for r in csv.DictReader(open(path)):
+        row = {}
+        for k, v in r.items():
+            if k in ("trial", "status", "varied", "error"):
+                row[k] = v
+            elif k.startswith("param:"):
+                try:
+                    row[k] = json.loads(v)
+                except ValueError:
+                    row[k] = v
+            else:
+                row[k] = _num(v) if v != "" else math.nan
+        row["point"], row["seed"], row["epochs"] = int(row["point"]), int(row["seed"]), int(row["epochs"])
+        pt = points.get(row["point"])
+        if pt is not None and re.fullmatch(r"p\d{3}-s\d+", r["trial"]):
+            row.update({f"param:{k}": v for k, v in pt["params"].items()})
+        rows.append(row)
+    return rows
+
+
 def metric_of(row: dict, name: str, prefer: str = "test") -> float:
     """A row's metric from the held-out test set when flown, else the last validation."""
     for pre in (prefer, "val"):
@@ -67,7 +95,9 @@ def point_summary(space: Space, rows: list) -> list:
     """Mean and sample std over seeds of each point's metrics (test and val)."""
     out = []
     for p in sorted({r["point"] for r in rows}):
-        rs = [r for r in rows if r["point"] == p]
+        rs = [r for r in rows if r["point"] == p and r.get("status") in COUNTED]
+        if not rs:
+            continue
         s = {"point": p, "varied": rs[0].get("varied") or "", "seeds": len(rs),
              **{k: rs[0][k] for k in rs[0] if k.startswith("param:")}}
         for pre in ("test", "val"):
@@ -137,8 +167,9 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
                 labels = [value_label(v) for v in order]
                 idx = {lab: i for i, lab in enumerate(labels)}
                 xs = np.array([idx.get(value_label(v), -1) for v in xs_raw], dtype=float)
+                counted = np.array([r.get("status") in COUNTED for r in rs], dtype=bool)
                 for i in range(len(labels)):
-                    sel = ys[(xs == i) & ~np.isnan(ys)]
+                    sel = ys[(xs == i) & ~np.isnan(ys) & counted]
                     if len(sel):
                         sd = sel.std(ddof=1) if len(sel) > 1 else 0.0
                         ax.errorbar(i, sel.mean(), yerr=sd, fmt="_", color="k", ms=16, capsize=4, zorder=3)
@@ -153,6 +184,9 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
             for x, y, r in zip(xs, ys, rs):
                 if math.isnan(y):
                     continue
+                if r.get("status") not in COUNTED:      # interrupted: shown, not averaged
+                    ax.scatter([x], [y], s=22, marker="x", color=colors[r["seed"]], zorder=2)
+                    continue
                 stopped = r.get("status") == "stopped"
                 ax.scatter([x], [y], s=22, facecolors="none" if stopped else colors[r["seed"]],
                            edgecolors=colors[r["seed"]], zorder=2)
@@ -165,6 +199,8 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
             ax.set_ylabel(label, fontsize=8)
         handles = [plt.Line2D([], [], marker="o", ls="", color=colors[s], label=f"seed {s}") for s in seeds]
         handles.append(plt.Line2D([], [], marker="o", ls="", mfc="none", color="gray", label="stopped by ASHA"))
+        if any(r.get("status") not in COUNTED for r in rows):
+            handles.append(plt.Line2D([], [], marker="x", ls="", color="gray", label="interrupted (not averaged)"))
         handles.append(plt.Line2D([], [], marker="_", ls="", color="k", ms=12, label="mean ± std over seeds"))
         fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
         fig.suptitle(f"{space.name}: {label} on {where}", fontsize=10)

@@ -134,6 +134,10 @@ def test_tiny_sweep_on_local_ray(tmp_path, capsys):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     info = json.loads((out / "sweep.json").read_text())
     assert (info["trials"], info["error"], info["address"], info["cluster_cpus"]) == (2, 0, "local", 2.0)
+    # the report can be rebuilt from results.csv alone
+    (out / "summary.md").unlink()
+    assert sweep.main([SMOKE, "--out", str(tmp_path), "--report"]) == 0
+    assert "| point | `lr` |" in (out / "summary.md").read_text()
     # a second run does not overwrite the sweep; --resume is the way to continue it
     assert sweep.main([SMOKE, "--out", str(tmp_path), "--quiet"]) == 2
     assert "already holds a sweep" in capsys.readouterr().err
