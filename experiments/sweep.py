@@ -127,29 +127,51 @@ def _params_json(path) -> dict:
         return {}
 
 
-def trial_rows(space, results, max_epochs: int) -> list:
+def tune_statuses(space, tune_dir: Path) -> dict:
+    """{trial name: Tune status} from the experiment state (TERMINATED, ERROR, RUNNING, PENDING, ...)."""
+    from ray.tune import ExperimentAnalysis
+
+    from rl.sweep_trial import trial_identity, trial_name
+
+    out = {}
+    for t in ExperimentAnalysis(str(tune_dir)).trials:
+        point, seed, _ = trial_identity(t.config or {}, space) if (t.config or {}).get("trial") else (None, 0, {})
+        out[trial_name(point, seed) if point is not None else t.trial_id] = t.status
+    return out
+
+
+def row_status(tune_status: str, error: bool, epochs: int, max_epochs: int) -> str:
+    """finished, stopped (by ASHA), incomplete (the sweep was interrupted while it ran) or error."""
+    if error or tune_status == "ERROR":
+        return "error"
+    if tune_status != "TERMINATED":
+        return "incomplete"
+    return "finished" if epochs >= max_epochs else "stopped"
+
+
+def trial_rows(space, results, max_epochs: int, statuses: dict) -> list:
     from rl.sweep_trial import trial_identity, trial_name
 
     points = {pt["point"]: pt for pt in space.points()}
-    # an interrupted fit leaves trials that ASHA did not stop short of max_epochs: "incomplete"
-    interrupted = results.num_terminated + results.num_errors < len(results)
     rows, seen = [], {}
     for res in results:
         cfg = res.config or _params_json(res.path)
         if not cfg:               # never started (interrupted before it): nothing to report
             continue
         point, seed, params = trial_identity(cfg, space)
+        trial_id = os.path.basename(res.path) if res.path else ""
         if point is None:           # Optuna: one point per distinct suggestion
             key = json.dumps(params, sort_keys=True, default=str)
             point = seen.setdefault(key, len(seen))
-            name = os.path.basename(res.path) if res.path else ""
+            name = trial_id
         else:
             name = trial_name(point, seed)
         m = res.metrics or {}
         epochs = int(m.get("epoch") or 0)
-        status = ("error" if res.error else "finished" if epochs >= max_epochs
-                  else "incomplete" if interrupted else "stopped")
-        row = {"trial": name, "point": point, "seed": seed, "status": status, "epochs": epochs,
+        if not m and not res.error:   # started but reported nothing before the interruption
+            continue
+        status = row_status(statuses.get(name, "TERMINATED"), bool(res.error), epochs, max_epochs)
+        row = {"trial": name, "trial_id": trial_id, "point": point, "seed": seed, "status": status, "epochs": epochs,
                "varied": points[point]["varied"] if point in points and space.design == "one_at_a_time" else "",
                **{f"param:{k}": v for k, v in params.items()}}
         row.update({k: v for k, v in m.items() if k.startswith(("val/", "eval/")) and isinstance(v, (int, float))})
@@ -197,6 +219,13 @@ def report_only(space, sweep_dir: Path) -> int:
         print(f"error: --report: {path} does not exist (run the sweep first)", file=sys.stderr)
         return 2
     rows = sweep_report.read_csv(space, path)
+    if (sweep_dir / "tune").exists():      # statuses as Tune recorded them (e.g. after an interruption)
+        statuses = tune_statuses(space, sweep_dir / "tune")
+        max_epochs = space.base().epochs
+        for r in rows:
+            if r["trial"] in statuses and r["status"] != "error":
+                r["status"] = row_status(statuses[r["trial"]], False, r["epochs"], max_epochs)
+        sweep_report.write_csv(rows, path)
     figures = write_report(space, rows, sweep_dir)
     print(json.dumps({"sweep": str(sweep_dir), "trials": len(rows), "figures": [str(f) for f in figures]}))
     return 0
@@ -256,7 +285,7 @@ def main(argv=None):
     results = tuner.fit()
     t_fit = time.perf_counter() - t0
 
-    rows = trial_rows(space, results, max_epochs)
+    rows = trial_rows(space, results, max_epochs, tune_statuses(space, tune_dir))
     t_test = 0.0 if args.no_test else test_phase(space, rows, sweep_dir, refs["test"])
     sweep_report.write_csv(rows, sweep_dir / "results.csv")
     figures = write_report(space, rows, sweep_dir)
@@ -279,7 +308,8 @@ def main(argv=None):
     write_json(sweep_dir / "sweep.json", info)
     print(json.dumps({"sweep": str(sweep_dir), "trials": len(rows), **counts, "wall_s": round(info["wall_s"]["total"], 1),
                       "results": str(sweep_dir / "results.csv"), "figures": [str(f) for f in figures]}))
-    if counts["incomplete"] or len(rows) < len(results):
+    if counts["incomplete"] or any(st != "TERMINATED" and st != "ERROR"
+                                   for st in tune_statuses(space, tune_dir).values()):
         print(f"the sweep was interrupted: continue it with --resume", file=sys.stderr)
     return 1 if counts["error"] or counts["incomplete"] else 0
 
