@@ -14,6 +14,7 @@ import io
 import json
 import math
 import re
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,7 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
             ys = np.array([metric_of(r, metric) for r in rs])
             if p.discrete:
                 order = [v for v in p.values]
-                base = space.base_value(p.key)
+                base = space.points()[0]["params"][p.key] if space.design == "one_at_a_time" else None
                 if not any(value_label(v) == value_label(base) for v in order) and space.design == "one_at_a_time":
                     order = [base] + order
                 labels = [value_label(v) for v in order]
@@ -173,8 +174,10 @@ def sensitivity_figures(space: Space, rows: list, out_dir) -> list:
                     if len(sel):
                         sd = sel.std(ddof=1) if len(sel) > 1 else 0.0
                         ax.errorbar(i, sel.mean(), yerr=sd, fmt="_", color="k", ms=16, capsize=4, zorder=3)
+                ax.set_xlim(-0.5, len(labels) - 0.5)
                 ax.set_xticks(range(len(labels)))
-                ax.set_xticklabels(labels, rotation=30 if max(map(len, labels)) > 5 else 0, fontsize=7)
+                ax.set_xticklabels([textwrap.fill(lab, 18) for lab in labels], fontsize=7,
+                                   rotation=30 if 5 < max(map(len, labels)) <= 18 else 0)
                 jitter = np.linspace(-0.12, 0.12, len(seeds)) if len(seeds) > 1 else np.zeros(1)
                 xs = xs + np.array([jitter[seeds.index(r["seed"])] for r in rs])
             else:

@@ -127,7 +127,9 @@ class Space:
         ``varied`` (the parameter a one-at-a-time point moves; None for the base and for product
         points) and ``params`` ({key: value} for every swept parameter)."""
         if self.design == "one_at_a_time":
-            base = {p.key: self.base_value(p.key) for p in self.params}
+            # a listed value that leaves the base config as it is stands for the base (e.g. {} for obs_bounds)
+            base = {p.key: next((v for v in p.values if not self.changes(p.key, v)), self.base_value(p.key))
+                    for p in self.params}
             pts = [(None, dict(base))]
             for p in self.params:
                 for v in p.values:
@@ -135,7 +137,8 @@ class Space:
                         # the other keys as the trial's config has them (another named reward
                         # brings its own weights)
                         cfg = apply_overrides(self.base(), [f"{p.key}={override_text(v)}"])
-                        pts.append((p.key, {**{k: value_in(cfg, k) for k in base}, p.key: v}))
+                        pts.append((p.key, {**{k: (value_in(cfg, k) if self.changes(k, value_in(cfg, k)) else base[k])
+                                                for k in base}, p.key: v}))
         else:
             rng = np.random.default_rng(self.search_seed)
             grid = [p for p in self.params if p.kind == "grid"]
