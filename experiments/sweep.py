@@ -258,7 +258,7 @@ def main(argv=None):
     from ray.tune.schedulers import ASHAScheduler
 
     import fe3lite
-    from fe3lite.atomic import write_json, write_text
+    from fe3lite.atomic import write_json
     from rl import sweep_report
     from rl.sweep_trial import run_trial
 

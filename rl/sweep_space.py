@@ -166,12 +166,6 @@ def value_in(cfg: TrainConfig, key: str):
     return d
 
 
-def _same(a, b) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        return float(a) == float(b)
-    return a == b
-
-
 def _sample(p: Param, rng):
     if p.kind == "choice":
         return p.values[int(rng.integers(len(p.values)))]

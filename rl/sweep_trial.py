@@ -16,8 +16,6 @@ reference. ``test_trial`` evaluates a finished trial's validation-selected check
 import math
 from pathlib import Path
 
-import numpy as np
-
 from .sweep_space import Space
 
 VAL_KEYS = ("deconflicted_pct", "nmac_count", "los_after_count", "truncated_count", "delta_e_mean_kj",
@@ -150,11 +148,3 @@ def test_trial(trial_dir: str, space: Space, reference) -> dict:
     out["test/epoch"] = int(ck["progress"]["epoch"])
     write_json(Path(trial_dir) / "test.json", {k: (v if math.isfinite(v) else None) for k, v in out.items()})
     return out
-
-
-def finite_or_nan(x) -> float:
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return math.nan
-    return x if np.isfinite(x) else math.nan
