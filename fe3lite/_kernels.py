@@ -106,7 +106,7 @@ def rotate(u, c, s):
 
 @ti.func
 def cpa_detect(r, v, dz, dvz, radius, height, lookahead, broadcast):
-    """State-based detection (SPEC 3, BlueSky's maths) for relative position r = p_i - p_o and
+    """State-based detection (docs/spec.md §3, BlueSky's maths) for relative position r = p_i - p_o and
     relative velocity v = v_i - v_o; dz, dvz vertical. Returns t_cpa, d_cpa, t_in, t_out, conflict."""
     vv = v.dot(v)
     t_cpa = 0.0
@@ -360,7 +360,7 @@ def direct_leg(state: ti.template(), i):
 
 @ti.func
 def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi):
-    """SPEC 3 'resolved': flying direct now, the predicted minimum horizontal distance to the
+    """docs/spec.md §3 'resolved': flying direct now, the predicted minimum horizontal distance to the
     intruder until the ownship arrives (or the intruder leaves) is >= R_nmac (1 + margin)."""
     clear = True
     vertical = ti.abs(state[i, S.intr_alt] - state[i, S.own_alt]) < prm[P.nmac_height]
@@ -392,7 +392,7 @@ def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t
     po, _ = _own(state, i)
     pi, _ = _intr(state, i)
     rel_o = po - cp
-    # SPEC 4.1: the ownship's predicted position at the CPA (its current one if the CPA is past);
+    # docs/spec.md §4.1: the ownship's predicted position at the CPA (its current one if the CPA is past);
     # not cut at the look-ahead, which would move it short of the conflict on first detection
     at_cpa = po + vo * ti.max(t_cpa, 0.0) - cp
     rel = pi - po

@@ -1,4 +1,4 @@
-"""Public batched conflict detection (SPEC 3), the same Taichi code the step kernel uses."""
+"""Public batched conflict detection (docs/spec.md §3), the same Taichi code the step kernel uses."""
 
 import math
 

@@ -107,7 +107,7 @@ _DYNAMIC = [
     Column("dist_to_dest_m", "m", "ownship distance to its destination"),
     Column("own_path_m", "m", "ownship ground track length flown since scenario start"),
     Column("offset_deg", "deg", "heading offset executed in the last step (after mirroring)"),
-    # conflict detection at the current time (SPEC 3)
+    # conflict detection at the current time (docs/spec.md §3)
     Column("range_m", "m", "horizontal ownship-intruder distance"),
     Column("t_cpa_s", "s", "time to closest point of approach"),
     Column("d_cpa_m", "m", "horizontal distance at closest point of approach"),
@@ -122,7 +122,7 @@ _DYNAMIC = [
     Column("end_time_s", "s", "simulated time at which the episode ended"),
     Column("end_tc_s", "s", "time to conflict at termination (0 on NMAC)"),
     Column("arrival_time_s", "s", "simulated time at which the ownship reached its destination"),
-    # outputs of the last step (reward ingredients, SPEC 4.4)
+    # outputs of the last step (reward ingredients, docs/spec.md §4.4)
     Column("step_energy_j", "J", "ownship energy used during the last step (dE_s)"),
     Column("step_progress_m", "m", "reduction of the ownship's distance to destination during the step (dd_OD)"),
     Column("extra_energy_j", "J", "energy of flown path + direct leg to destination - original route energy (dE_t)"),
@@ -186,7 +186,7 @@ class Phase:
     )
 
 
-# --- observation, memorandum Table 2 / SPEC 4.1, route frame, mirrored for left encounters ---
+# --- observation, memorandum Table 2 / docs/spec.md §4.1, route frame, mirrored for left encounters ---
 OBS = Layout([
     ObsColumn("sim_time", "s", 0.0, 4100.0, "simulation time"),
     ObsColumn("time_to_conflict", "s", 0.0, 180.0, "time to conflict t_c"),

@@ -1,4 +1,4 @@
-"""Set-level metrics of SPEC 4.6 (memorandum Figs 5-8) from per-scenario outcomes.
+"""Set-level metrics of docs/spec.md §4.6 (memorandum Figs 5-8) from per-scenario outcomes.
 
 All inputs are per-scenario NumPy arrays (``rollout.Outcomes`` columns or the same names
 collected by a training loop). Scenarios whose conflict was never detected are counted

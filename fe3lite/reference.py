@@ -78,7 +78,7 @@ def rotate(u, c, s):
 
 
 def cpa_detect(r, v, dz, dvz, radius, height, lookahead, broadcast):
-    """State-based detection (SPEC 3) for relative position r = p_i - p_o and relative velocity
+    """State-based detection (docs/spec.md §3) for relative position r = p_i - p_o and relative velocity
     v = v_i - v_o (arrays, last axis 2); dz, dvz vertical (broadcastable). Vectorised.
 
     Returns t_cpa, d_cpa, t_in, t_out, conflict (float64 arrays and a bool array)."""
@@ -327,7 +327,7 @@ def direct_leg(st):
 
 
 def line_of_sight_clear(prm, st, fl, vi):
-    """SPEC 3 'resolved': flying direct now, the predicted minimum horizontal distance to the
+    """docs/spec.md §3 'resolved': flying direct now, the predicted minimum horizontal distance to the
     intruder until the ownship arrives (or the intruder leaves) is >= R_nmac (1 + margin)."""
     clear = True
     vertical = abs(st[S.intr_alt] - st[S.own_alt]) < prm[P.nmac_height]
@@ -357,7 +357,7 @@ def observation_features(st, t_cpa, vo, vi):
     po, _ = _own(st)
     pi, _ = _intr(st)
     rel_o = po - cp
-    at_cpa = po + vo * max(t_cpa, 0.0) - cp          # predicted position at the CPA (SPEC 4.1)
+    at_cpa = po + vo * max(t_cpa, 0.0) - cp          # predicted position at the CPA (docs/spec.md §4.1)
     rel = pi - po
     relv = vi - vo
     return np.array([

@@ -67,7 +67,7 @@ def _range(name, value, lo, hi):
 
 @dataclass(frozen=True)
 class PaperParams:
-    """The memorandum's pairwise family (SPEC 1); the defaults reproduce it exactly.
+    """The memorandum's pairwise family (docs/spec.md §1); the defaults reproduce it exactly.
 
     Ranges are [low, high] pairs drawn uniformly per scenario; equal ends give a constant.
     """

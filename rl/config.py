@@ -2,7 +2,7 @@
 
 Presets:
 
-- ``paper``: exactly the memorandum / SPEC 4.5 protocol (150 right-side training scenarios,
+- ``paper``: exactly the memorandum / docs/spec.md §4.5 protocol (150 right-side training scenarios,
   50 epochs, 100 fixed validation scenarios, 100 updates of 256 per collected time step,
   epsilon 1 -> 0.25 over 500k transitions, replay 300k, Adam 1e-5, gamma 0.99, soft update
   zeta 0.99, MLP 3 x 64 LeakyReLU, no NMAC penalty, reward distance in m).
@@ -34,7 +34,7 @@ class TrainConfig:
     name: str = ""                       # run name; runs/<name>/ (default: preset-seed<seed>)
     seed: int = 0                        # torch seed: network init, exploration, replay sampling
     device: str = "cpu"                  # "cpu", "cuda" or "auto"
-    # data (SPEC 4.5): scenario sets are generated with the 'paper' generator
+    # data (docs/spec.md §4.5): scenario sets are generated with the 'paper' generator
     train_scenarios: int = 150
     train_seed: int = 1
     train_side: str = "right"            # the memorandum trains on right-side encounters only
@@ -44,7 +44,7 @@ class TrainConfig:
     num_envs: int = 0                    # parallel scenarios in the env; 0 = all training scenarios
     shuffle: bool = False                # shuffle the training order each epoch
     epochs: int = 50
-    # Double DQN (SPEC 4.5)
+    # Double DQN (docs/spec.md §4.5)
     hidden: tuple = (64, 64, 64)
     activation: str = "leaky_relu"
     lr: float = 1e-5
@@ -71,7 +71,7 @@ class TrainConfig:
     pretrain_updates: int = 0            # updates on demonstrations alone before the first epoch
     dagger_states: int = 0               # states the agent visits per epoch labelled by the exhaustive search
     label_fraction: float = 0.25         # share of every mini-batch drawn from those labels (margin loss only)
-    # simulator and reward (SPEC 2-4)
+    # simulator and reward (docs/spec.md §2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
     validate_with_flyout: bool = True    # validation also flies out, measuring post-resolution separation

@@ -8,7 +8,7 @@ with the same interface). One ``step`` is one kernel launch for all rows.
 |---|---|---|
 | ``observation`` | (B, 10) float32 | Table-2 features in [-1, 1] (``fe3lite.layout.OBS``) |
 | ``action`` | (B,) int64 | heading offset index 0..90 (offset = index - 45 deg) |
-| ``reward`` | (B, 1) float32 | SPEC 4.4, computed in the step kernel from ``SimConfig.reward`` |
+| ``reward`` | (B, 1) float32 | docs/spec.md §4.4, computed in the step kernel from ``SimConfig.reward`` |
 | ``terminated`` | (B, 1) bool | resolved (clear line of sight) or NMAC |
 | ``truncated`` | (B, 1) bool | agent / simulation time limit, or an idle row (see ``valid``) |
 | ``valid`` | (B,) bool | this row carried a real transition in this step |

@@ -10,12 +10,12 @@ observations), so what a caller keeps is never overwritten by a later step.
 
 | item | value |
 |---|---|
-| observation | ``Box(-1, 1, (10,), float32)``, the Table-2 observation of ``fe3lite.layout.OBS`` (SPEC 4.1), each column scaled by its bound; ``obs_to_si`` undoes the scaling |
-| action | ``Discrete(SimConfig.n_actions)`` (91): index k is the heading offset (k - 45) deg from the original route (SPEC 4.2); mirrored for left encounters inside the simulator |
+| observation | ``Box(-1, 1, (10,), float32)``, the Table-2 observation of ``fe3lite.layout.OBS`` (docs/spec.md §4.1), each column scaled by its bound; ``obs_to_si`` undoes the scaling |
+| action | ``Discrete(SimConfig.n_actions)`` (91): index k is the heading offset (k - 45) deg from the original route (docs/spec.md §4.2); mirrored for left encounters inside the simulator |
 | reward | computed by the step kernel from ``SimConfig.reward`` (docs/rewards.md; default ``energy``: minus the step's whole-flight energy change per 100 J, -50 for an NMAC) |
 | terminated | resolved (clear line of sight to the destination) or NMAC |
 | truncated | agent time >= ``SimConfig.agent_time_limit_s`` or simulated time >= ``sim_time_limit_s`` |
-| initial state | the scenario flown along both routes to the first detection of its conflict (SPEC 3); a scenario whose conflict is never detected (phase ``NO_CONFLICT``) is skipped and the next one of the stream is used (``info["skipped_no_conflict"]`` counts them) |
+| initial state | the scenario flown along both routes to the first detection of its conflict (docs/spec.md §3); a scenario whose conflict is never detected (phase ``NO_CONFLICT``) is skipped and the next one of the stream is used (``info["skipped_no_conflict"]`` counts them) |
 
 Scenario streams (deterministic for a seed):
 

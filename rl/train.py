@@ -1,4 +1,4 @@
-"""Double DQN training with the memorandum's epoch protocol (SPEC 4.5, 4.6).
+"""Double DQN training with the memorandum's epoch protocol (docs/spec.md §4.5, 4.6).
 
 Reads top to bottom: config -> seeding -> scenario sets -> env -> Q-network and exploration ->
 collector -> replay buffer -> learner -> for each epoch: collect every training scenario once
@@ -58,7 +58,7 @@ def scenario_sets(cfg: TrainConfig):
 
 def epsilon_at(cfg: TrainConfig, transitions: int) -> float:
     """epsilon after ``transitions`` collected transitions: linear eps_init -> eps_end over
-    eps_anneal_transitions, then constant (SPEC 4.5). Computed in float64 from the count, so
+    eps_anneal_transitions, then constant (docs/spec.md §4.5). Computed in float64 from the count, so
     it is exact and O(1) (TorchRL's EGreedyModule.step(n) loops n times in float32)."""
     frac = min(transitions / cfg.eps_anneal_transitions, 1.0)
     return cfg.eps_init + (cfg.eps_end - cfg.eps_init) * frac

@@ -1,4 +1,4 @@
-"""Conflict detection (SPEC 3) on geometries that can be checked by hand, for the Taichi
+"""Conflict detection (docs/spec.md §3) on geometries that can be checked by hand, for the Taichi
 detector (fe3lite.detect) and its NumPy twin (fe3lite.reference.detect_np) alike."""
 
 import math

@@ -103,13 +103,20 @@ def test_spec_power_table_matches_the_power_model():
     assert np.isclose(float(power_parts(20.0)["total"]) * 400 / 1000, 40.4, atol=0.05)   # "the route costs 40.4 kJ"
 
 
-def test_readme_and_docs_stand_on_their_own():
+def test_the_repository_stands_on_its_own():
+    """No tracked text file (code, tests, docs, examples) refers to material outside the
+    repository; modelling choices are cited as docs/spec.md sections."""
     import re
+    import subprocess
 
     root = DOC.parents[1]
-    files = [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+    tracked = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True).stdout.split()
+    if not tracked:                                   # not a git checkout (an unpacked sdist): what is here
+        tracked = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and ".venv" not in p.parts]
+    files = [root / f for f in tracked if f.endswith((".py", ".md", ".c", ".toml", ".sh", ".yaml", ".json"))
+             and f != "tests/test_sim_docs.py"]
     outside = re.compile(r"\.\./shared|shared/(spec|notes|seed)|SPEC\.md|power_model\.md|STACK\.md|\bSPEC \d|"
                          r"\bSPEC §|issue #\d")
-    found = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files
-             for i, line in enumerate(p.read_text().splitlines(), 1) if outside.search(line)]
+    found = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files if p.is_file()
+             for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if outside.search(line)]
     assert not found, "references to material outside the repository:\n" + "\n".join(found)

@@ -24,7 +24,7 @@ def angle_between(ax, ay, bx, by):
 
 # ------------------------------------------------------------------ paper default ----
 def test_paper_default_geometry_and_connection():
-    """SPEC 1: both reach the conflict point at t = 200 s (d_cpa = 0); the agent connects at the
+    """docs/spec.md §1: both reach the conflict point at t = 200 s (d_cpa = 0); the agent connects at the
     first decision step with range <= 6000 m and t_in <= 180 s."""
     n = 24
     scen = fe3lite.generate("paper", n, seed=0)

@@ -139,7 +139,7 @@ def test_generator_options_are_validated():
 
 
 def test_generator_variations():
-    """The options a researcher needs next change exactly what they say (SPEC 1)."""
+    """The options a researcher needs next change exactly what they say (docs/spec.md §1)."""
     base = fe3lite.generate("paper", 20, seed=2)
     alt = fe3lite.generate("paper", 20, seed=2, params={"altitude_offset_m": [200.0, 200.0]})
     np.testing.assert_array_equal(alt.column("intr_alt") - alt.column("own_alt"), 200.0)

@@ -1,4 +1,4 @@
-"""Process-separated mode (memorandum 2.1, SPEC 5): simulator and agent in two processes.
+"""Process-separated mode (memorandum 2.1, docs/spec.md §5): simulator and agent in two processes.
 
 The state buffers live in memory both processes map (POSIX shared memory on CPU, CUDA IPC
 on GPU); two named FIFOs carry the handshake and the turn-taking. The wire format is in
