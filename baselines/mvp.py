@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from fe3lite.config import ConfigError
-from fe3lite.detect import detect
+from fe3lite.detection import detect
 from fe3lite.layout import S
 
 from .common import EPS_V2, center_action, geometry, last_action, offset_to_action, signed_offset_deg

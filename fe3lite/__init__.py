@@ -16,7 +16,7 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _EXPORTS = {
     "ConfigError": "config", "PowerConfig": "config", "RewardConfig": "config", "SimConfig": "config",
-    "detect": "detect",
+    "detect": "detection",
     "FLAGS": "layout", "OBS": "layout", "OBS_DIM": "layout", "SCENARIO": "layout", "STATE": "layout",
     "Phase": "layout",
     "PaperParams": "scenarios", "ScenarioError": "scenarios", "ScenarioSet": "scenarios", "generate": "scenarios",

@@ -136,3 +136,11 @@ def test_simulator_connects_at_first_detection():
     assert bool(d["in_conflict"][0])
     for k, col in (("t_cpa", S.t_cpa_s), ("d_cpa", S.d_cpa_m), ("t_in", S.t_in_s), ("t_out", S.t_out_s)):
         assert float(d[k][0]) == pytest.approx(float(st[0, col]), abs=1e-3)
+
+
+def test_fe3lite_detect_stays_the_function_after_its_module_is_imported():
+    """``fe3lite.detect`` is the function even once a resolver imported the detection module."""
+    import fe3lite.detection
+    import baselines.mvp  # noqa: F401  (imports the detection module)
+
+    assert fe3lite.detect is fe3lite.detection.detect and callable(fe3lite.detect)

@@ -71,7 +71,7 @@ def test_log_reads_back_with_the_official_reader(run):
     assert {"/run/scenarios", "/run/outcomes"} <= topics
     run_meta = meta["fe3lite.run"]
     assert run_meta["format"] == "fe3lite.tracklog" and run_meta["format_version"] == "2"
-    assert json.loads(run_meta["sim_config"]) == to_dict(sim.config)
+    assert json.loads(run_meta["sim_config"]) == json.loads(json.dumps(to_dict(sim.config)))   # tuples as lists
     assert run_meta["seed"] == str(SEED)
     assert json.loads(run_meta["scenario_set"])["params"]["distance_past_conflict_m"] == 1000.0
     versions = json.loads(run_meta["versions"])
