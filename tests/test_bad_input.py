@@ -19,6 +19,7 @@ import torch
 
 import fe3lite
 from fe3lite import atomic
+from fe3lite.params import MAX_ACTIONS
 from fe3lite.config import ConfigError
 from fe3lite.scenarios import ScenarioError, ScenarioSet
 from rl.config import preset
@@ -89,7 +90,7 @@ def test_an_evaluation_where_nothing_resolves_still_writes_eval_json(evaluate_py
     ({k: v for k, v in NET.items() if k != "activation"}, "net metadata lacks ['activation']"),
     ("leaky_relu", "field 'net' must be a dict"),
     ({**NET, "hidden": "64"}, "net hidden='64' is invalid"),
-    ({**NET, "n_actions": 0}, "net n_actions=0 is invalid: must be an int in 1..181"),
+    ({**NET, "n_actions": 0}, f"net n_actions=0 is invalid: must be an int in 1..{MAX_ACTIONS}"),
     ({**NET, "activation": "gelu"}, "net activation='gelu' is invalid"),
 ])
 def test_bad_net_metadata_is_refused_by_name(tmp_path, net, message):

@@ -38,7 +38,7 @@ def test_train_help_lists_config_fields_with_types_and_defaults_without_taichi()
     assert "usage: fe3lite train" in out and "[Taichi]" not in out + r.stderr
     lines = {ln.split()[0]: ln.split() for ln in out.splitlines() if ln.startswith("  ") and len(ln.split()) >= 3}
     assert lines["lr"][1:3] == ["float", "1e-05"]
-    assert lines["sim.reward.w_nmac"][1:3] == ["float", "0.0"]
+    assert lines["sim.reward.w_nmac"][1:3] == ["float", "-50.0"]          # the default `energy` reward
     assert lines["sim.power.include_turn_load"][1:3] == ["bool", "False"]
     assert out.strip().endswith("LIGHT")
 

@@ -111,7 +111,7 @@ SCENARIO_PARAMS = {"side": "both", "wind_speed_m_s": [0, 8], "crossing_time_offs
 def test_c_peer_flies_the_taichi_kernels_trajectories(peer):
     n = 32
     scen = fe3lite.generate("paper", n, seed=11, params=SCENARIO_PARAMS)
-    reward = fe3lite.config.RewardConfig(w_nmac=-1.0, distance_unit_m=1000.0)
+    reward = fe3lite.config.RewardConfig.named("paper-km")
     cfg = fe3lite.SimConfig(resolution_margin=0.05, reward=reward)
     py = fe3lite.Simulator(n, cfg)
     with peer.connect(config=cfg, batch_size=n) as c:

@@ -207,7 +207,9 @@ def test_path_length_matches_the_positions(pp, acts, lookahead):
         prev = act
         k += 1
     p = sim.state[0].double()
-    assert float(p[S.own_path_m]) >= float(torch.dist(p[[S.own_x, S.own_y]], start)) - 1e-2
+    # own_path_m is a float32 running sum (docs/simulator.md): good to a few 1e-6 of its value over an episode
+    straight = float(torch.dist(p[[S.own_x, S.own_y]], start))
+    assert float(p[S.own_path_m]) >= straight - max(1e-2, 5e-6 * straight)
     if int(sim.phase[0]) == Phase.ENDED:
         # the fly-out goes all the way: a ground track at least as long as the distance left
         left, path0 = float(p[S.dist_to_dest_m]), float(p[S.own_path_m])

@@ -16,7 +16,7 @@
  * What it models (docs/spec.md sections): kinematics at decision steps and substeps with the
  * heading-rate limit and the wind crab (2); arrival, NMAC at every substep, state-based
  * detection, connection, resolution, truncation and fly-out (3); the Table-2 observation with
- * mirroring (4.1-4.3); the reward of Table 3 (4.4); the power in level flight (6). The numbers
+ * mirroring (4.1-4.3); the reward of Table 3 with the energy-to-go term of docs/rewards.md (4.4); the power in level flight (6). The numbers
  * of the configuration (time steps, rate limit, thresholds, look-ahead, limits, power and
  * reward parameters) come from the `config` line of HELLO; a configuration it does not model
  * (`include_turn_load`, `drag_mode="projected"`) is refused by name. It keeps its own double-
@@ -304,11 +304,11 @@ static struct {
     double mass_kg, n_rotors, rotor_diameter_m, front_plate_area_m2, air_density_kg_m3, gravity_m_s2, kappa,
         profile_mu_factor, solidity, blade_cd0, tip_speed_m_s, electrical_efficiency;
     double w_energy, w_progress, terminal_base, w_late, late_threshold_s, w_extra_energy, w_nmac, energy_unit_j,
-        distance_unit_m;
+        distance_unit_m, w_energy_to_go;
     int include_profile;
 } g_cfg = {1.0, 0.1, 150.0, 152.4, 30.48, 6000.0, 180.0, 0.0, 300.0, 4100.0,
            1.41, 4, 0.24, 0.012, 1.225, 9.81, 1.15, 4.65, 0.10, 0.012, 72.0, 1.0,
-           -0.002, 0.001, 0.75, -0.5, 60.0, -0.001, 0.0, 1000.0, 1.0, 1};
+           -0.002, 0.001, 0.75, -0.5, 60.0, -0.001, 0.0, 1000.0, 1.0, 0.0, 1};
 static int g_n_substeps = 10;
 #define SUBSTEP_S g_cfg.substep_dt_s
 #define N_SUBSTEPS g_n_substeps
@@ -344,7 +344,7 @@ static const char *parse_config(const char *json, char *why, size_t n) {
         {"w_energy", &g_cfg.w_energy}, {"w_progress", &g_cfg.w_progress}, {"terminal_base", &g_cfg.terminal_base},
         {"w_late", &g_cfg.w_late}, {"late_threshold_s", &g_cfg.late_threshold_s},
         {"w_extra_energy", &g_cfg.w_extra_energy}, {"w_nmac", &g_cfg.w_nmac}, {"energy_unit_j", &g_cfg.energy_unit_j},
-        {"distance_unit_m", &g_cfg.distance_unit_m}};
+        {"distance_unit_m", &g_cfg.distance_unit_m}, {"w_energy_to_go", &g_cfg.w_energy_to_go}};
     static const char *unsupported[] = {"\"include_turn_load\":true", "\"drag_mode\":\"projected\""};
     char pat[64];
     for (size_t k = 0; k < sizeof nums / sizeof nums[0]; k++) {
@@ -581,6 +581,8 @@ static void reset_row(row_t *r, const float *sc) { /* sc: the 16 values of SCENA
 static void step_row(row_t *r, int action) {
     double off_deg = r->mirror * (double)(action - CENTER_ACTION);
     double d0 = hypot(r->oxd - r->ox, r->oyd - r->oy);
+    double gvx, gvy, t_togo0, t_togo1;
+    direct_leg(r, &gvx, &gvy, &t_togo0);     /* time of the direct leg before the step */
     int nmac;
     double min_r2;
     double e = advance(r, 0, r->route_psi + off_deg * DEG, 1, &nmac, &min_r2);
@@ -599,6 +601,9 @@ static void step_row(row_t *r, int action) {
     r->trunc = !r->term && (r->agent_t >= AGENT_LIMIT_S - TIME_SLACK_S || now_s(r) >= SIM_LIMIT_S - TIME_SLACK_S);
     r->nmac = nmac;
     r->reward = g_cfg.w_energy * e / g_cfg.energy_unit_j + g_cfg.w_progress * (d0 - d1) / g_cfg.distance_unit_m;
+    /* energy-to-go potential (docs/rewards.md): the change of the direct leg's energy at cruise power */
+    direct_leg(r, &gvx, &gvy, &t_togo1);
+    r->reward += g_cfg.w_energy_to_go * r->p_w * (t_togo1 - t_togo0) / g_cfg.energy_unit_j;
     r->extra_e = 0.0;
     if (r->term || r->trunc) {
         double vx, vy, t_direct;
