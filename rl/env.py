@@ -14,7 +14,7 @@ with the same interface). One ``step`` is one kernel launch for all rows.
 | ``valid`` | (B,) bool | this row carried a real transition in this step |
 | ``scenario`` | (B,) int64 | index of the scenario in the env's scenario table (-1: idle) |
 
-Scenario schedule. ``schedule="cycle"`` hands scenarios 0, 1, 2, ... (mod N) to rows as they
+Scenario schedule (an ``rl.schedule.Schedule`` with ``assign="shared"``). ``schedule="cycle"`` hands scenarios 0, 1, 2, ... (mod N) to rows as they
 reset, forever. ``schedule="epoch"`` runs each scenario of the table once per epoch
 (``start_epoch()``); rows with nothing left to run are *idle*: their steps are flagged
 ``valid=False`` and ``truncated=True`` so that TorchRL resets them, and training code drops
@@ -34,6 +34,8 @@ from torchrl.envs import EnvBase
 
 from fe3lite.layout import OBS_DIM, F, Phase, S
 from fe3lite.scenarios import ScenarioSet, validate_table
+
+from .schedule import Schedule
 
 # per-episode outcome columns kept for the epoch metrics (state float / flag int)
 _RESULT_STATE = ("min_sep_connected_m", "end_tc_s", "extra_energy_j", "route_energy_j", "own_energy_j",
@@ -64,10 +66,9 @@ class Fe3liteEnv(EnvBase):
         self.table = table
         self.n_scenarios = table.shape[0]
         self.scenario_index = torch.full((b,), -1, dtype=torch.int64, device=self.device)
-        self._next = torch.zeros((), dtype=torch.int64, device=self.device)
-        self._limit = torch.full((), self.n_scenarios if schedule == "epoch" else 2 ** 62, dtype=torch.int64,
-                                 device=self.device)
-        self._order = torch.arange(self.n_scenarios, device=self.device)
+        # rows reset take the next scenarios in row order (epoch: each scenario once)
+        self.scheduler = Schedule(b, assign="shared", size=self.n_scenarios,
+                                  limit=self.n_scenarios if schedule == "epoch" else None, device=self.device)
         n = self.n_scenarios
         self.results = {k: torch.zeros(n + 1, device=self.device) for k in _RESULT_STATE}
         self.results.update({k: torch.zeros(n + 1, dtype=torch.int64, device=self.device) for k in _RESULT_FLAGS})
@@ -95,12 +96,7 @@ class Fe3liteEnv(EnvBase):
         """Epoch schedule: queue every scenario once (in ``order`` if given) and free all rows."""
         if self.schedule != "epoch":
             raise RuntimeError("start_epoch() needs schedule='epoch'")
-        if order is not None:
-            order = torch.as_tensor(order, dtype=torch.int64, device=self.device)
-            if sorted(order.tolist()) != list(range(self.n_scenarios)):
-                raise ValueError(f"order must be a permutation of 0..{self.n_scenarios - 1}")
-            self._order = order
-        self._next.zero_()
+        self.scheduler.restart(order=order)
         for v in self.results.values():
             v.zero_()
         self.sim.flags[:, F.phase] = Phase.EMPTY
@@ -112,7 +108,7 @@ class Fe3liteEnv(EnvBase):
 
     def epoch_done(self) -> torch.Tensor:
         """``epoch_finished()`` as a bool tensor on the env's device (no host sync)."""
-        return (self._next >= self._limit) & ~self.sim.connected.any()
+        return self.scheduler.exhausted() & ~self.sim.connected.any()
 
     def epoch_results(self) -> dict:
         """Per-scenario outcomes of the current epoch as NumPy arrays (names as fe3lite.rollout)."""
@@ -131,12 +127,7 @@ class Fe3liteEnv(EnvBase):
         if mask is None:
             mask = torch.ones(b, dtype=torch.bool, device=self.device)
         # hand out the next scenarios to the rows being reset, in row order, without a host sync
-        rank = torch.cumsum(mask.long(), 0) - 1
-        slot = self._next + rank
-        has = mask & (slot < self._limit)
-        pos = torch.remainder(slot, self.n_scenarios)
-        idx = torch.where(has, self._order[pos], torch.full_like(pos, -1))
-        self._next += mask.long().sum()
+        idx, has = self.scheduler.take(mask)
         src = self.table[idx.clamp(min=0)]
         self.scenario_index = torch.where(mask, idx, self.scenario_index)
         self.sim.flags[:, F.phase] = torch.where(mask & ~has, Phase.EMPTY, self.sim.flags[:, F.phase])

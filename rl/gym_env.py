@@ -35,7 +35,6 @@ ignored, it is loaded with its next scenario, and it returns the new first obser
 reward 0, ``terminated = truncated = False`` and the reset infos.
 """
 
-import math
 from collections import OrderedDict
 
 import gymnasium
@@ -48,6 +47,8 @@ from gymnasium.vector.utils import batch_space
 from fe3lite import OBS, OBS_DIM, SCENARIO, PaperParams, Phase, ScenarioSet, SimConfig, Simulator, generate
 from fe3lite.layout import FLAGS, STATE
 from fe3lite.scenarios import GENERATORS
+
+from .schedule import Schedule
 
 ENV_ID = "fe3lite/PairwiseConflict-v0"
 _OBS_LOW = np.array([c.low for c in OBS.columns], dtype=np.float64)
@@ -195,26 +196,16 @@ class _Core:
         self.source = _ScenarioSource(scenarios, generator, params, self.sim.device)
         self.max_no_conflict_skips = int(max_no_conflict_skips)
         self._n = n
-        self._stream_seed = np.zeros(n, dtype=np.int64)
-        self._next_index = np.arange(n, dtype=np.int64)
-        self._stride = n
-        self._seeded = False
+        # sub-environment i of n plays stream indices i, i + n, i + 2n, ... of the stream's seed
+        self.scheduler = Schedule(n, assign="strided", size=self.source.size)
         self._src = torch.zeros(n, len(SCENARIO), dtype=torch.float32, device=self.sim.device)
         self._action = torch.zeros(n, dtype=torch.int64, device=self.sim.device)
         self._scenario_index = np.zeros(n, dtype=np.int64)
         self._center = self.config.max_offset_deg // self.config.offset_step_deg
 
-    def _start_streams(self, seed):
-        """Restart every row's stream at its first scenario for this seed."""
-        self._stream_seed[:] = seed
-        self._next_index[:] = np.arange(self._n)
-        self._seeded = True
-
     def _skip_limit(self):
-        if self.source.fixed is None:
-            return self.max_no_conflict_skips
-        cycle = self.source.size // math.gcd(self._stride, self.source.size)
-        return min(self.max_no_conflict_skips, cycle)
+        cycle = self.scheduler.cycle_length()
+        return self.max_no_conflict_skips if cycle is None else min(self.max_no_conflict_skips, cycle)
 
     def _load(self, rows):
         """Load each row in ``rows`` (bool (n,)) with the next scenario of its stream that has a
@@ -226,14 +217,13 @@ class _Core:
         pending = rows.copy()
         limit = self._skip_limit()
         while True:
-            idx = self._next_index[pending].copy()
-            self._next_index[pending] += self._stride
-            table, lab, scen = self.source.rows(self._stream_seed[pending], idx)
+            idx = self.scheduler.take(torch.from_numpy(pending))[0].numpy()[pending]
+            table, lab, scen = self.source.rows(np.full(len(idx), self.scheduler.seed, dtype=np.int64), idx)
             mask = torch.from_numpy(pending).to(self.sim.device)
             self._src[mask] = table
             self.sim.reset(self._src, mask, check=False)   # rows of validated ScenarioSets
             self._scenario_index[pending] = scen
-            seeds[pending] = self._stream_seed[pending] if self.source.fixed is None else self.source.fixed.seed
+            seeds[pending] = self.scheduler.seed if self.source.fixed is None else self.source.fixed.seed
             for k in labels:
                 labels[k][pending] = lab[k]
             no_conflict = pending & (self.sim.phase.cpu().numpy() == Phase.NO_CONFLICT)
@@ -326,11 +316,11 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
                     raise ValueError(f"options['index']={index!r} is invalid: must be an int in 0..{hi - 1}"
                                      + (" (a row of the fixed ScenarioSet)" if self.source.fixed is not None else ""))
         if seed is not None:
-            self._start_streams(int(seed))
-        elif not self._seeded:
-            self._start_streams(int(self.np_random.integers(0, 2 ** 63 - 1)) if self.source.fixed is None else 0)
+            self.scheduler.restart(int(seed))
+        elif not self.scheduler.started:
+            self.scheduler.restart(int(self.np_random.integers(0, 2 ** 63 - 1)) if self.source.fixed is None else 0)
         if index is not None:
-            self._next_index[0] = int(index)
+            self.scheduler.set_next(0, int(index))
         stream = self._load(np.ones(1, dtype=bool))
         obs, state, flags = self._read()
         info = {k: v[0].item() for k, v in stream.items()}
@@ -416,9 +406,9 @@ class Fe3liteVectorEnv(_Core, VectorEnv):
             raise ValueError(f"options has unknown key(s) {sorted(options)}; Fe3liteVectorEnv.reset takes none")
         super().reset(seed=seed)
         if seed is not None:
-            self._start_streams(int(seed))
-        elif not self._seeded:
-            self._start_streams(int(self.np_random.integers(0, 2 ** 63 - 1)) if self.source.fixed is None else 0)
+            self.scheduler.restart(int(seed))
+        elif not self.scheduler.started:
+            self.scheduler.restart(int(self.np_random.integers(0, 2 ** 63 - 1)) if self.source.fixed is None else 0)
         stream = self._load(np.ones(self.num_envs, dtype=bool))
         obs, state, flags = self._read()
         infos = dict(stream)
