@@ -169,11 +169,52 @@ def disc(x, y, z, radius, rgba, thickness=2.0) -> dict:
             "top_scale": 1.0, "color": _c(rgba)}
 
 
+# ------------------------------------------------------------------ the recorder -----
+class TrackRecorder:
+    """In-memory copy of the track samples a ``TrackLogger`` writes (the same samples, from the
+    same code): pass ``recorder=TrackRecorder()`` to a logger, or use a logger with ``path=None``
+    to record without writing a file. ``tracks(sid)`` gives one scenario's samples as arrays."""
+
+    def __init__(self):
+        self._samples = {}      # scenario index -> list of (time_s, own_x, own_y, intr_x, intr_y, offset, phase, interp)
+        self._info = {}         # scenario index -> start / destination points
+
+    def start(self, sid, s):
+        self._info[sid] = {"own_start": np.array([s[S.own_x0], s[S.own_y0]], dtype=np.float64),
+                           "own_dest": np.array([s[S.own_xd], s[S.own_yd]], dtype=np.float64),
+                           "intr_start": np.array([s[S.intr_x0], s[S.intr_y0]], dtype=np.float64),
+                           "intr_dest": np.array([s[S.intr_xd], s[S.intr_yd]], dtype=np.float64)}
+        self._samples[sid] = []
+
+    def add(self, sid, vals, phase, interpolated):
+        self._samples[sid].append((vals["time_s"], vals["own_x"], vals["own_y"], vals["intr_x"], vals["intr_y"],
+                                   vals["offset_deg"], phase, interpolated))
+
+    @property
+    def scenarios(self):
+        return sorted(self._samples)
+
+    def tracks(self, sid) -> dict:
+        """time_s, own_xy, intr_xy, offset_deg, phase, interpolated (samples in time order),
+        connected (the agent was in command: phase CONNECTED, or ENDED at the episode's last
+        step) and the scenario's start and destination points."""
+        if sid not in self._samples:
+            raise TrackLogError(f"scenario {sid} was not recorded; recorded: {self.scenarios}")
+        a = np.array([r[:6] for r in self._samples[sid]], dtype=np.float64).reshape(-1, 6)
+        phase = np.array([r[6] for r in self._samples[sid]], dtype=np.int64)
+        return {"time_s": a[:, 0], "own_xy": a[:, 1:3], "intr_xy": a[:, 3:5], "offset_deg": a[:, 5],
+                "phase": phase, "interpolated": np.array([r[7] for r in self._samples[sid]], dtype=bool),
+                "connected": (phase == Phase.CONNECTED) | (phase == Phase.ENDED), **self._info[sid]}
+
+
 # ------------------------------------------------------------------ the logger -------
 class TrackLogger:
     """Streaming MCAP writer of scenario tracks; an ``on_event`` hook for ``rollout.run``.
 
-    path: the .mcap file (parent folders are created; an existing file is replaced).
+    path: the .mcap file (parent folders are created; an existing file is replaced); None
+        writes no file (record into ``recorder`` only).
+    recorder: a ``TrackRecorder`` that keeps every sample in memory (with ``path=None`` one is
+        made); ``self.recorder``.
     metadata: str -> JSON-able values saved in the ``fe3lite.run`` metadata record
         (e.g. run name, checkpoint, epoch, seed).
     origin: geodetic origin (lat deg, lon deg[, alt m]) of the scenario frame, for LocationFix.
@@ -191,9 +232,12 @@ class TrackLogger:
     def __init__(self, path, *, metadata: dict | None = None, origin=DEFAULT_ORIGIN, scenarios=None,
                  max_scenarios: int | None = None, first_index: int = 0, scene: bool = True,
                  location: bool = True, scene_every: int = 1, flush_interval_s: float = 1.0,
-                 chunk_size: int = 256 * 1024):
+                 chunk_size: int = 256 * 1024, recorder: TrackRecorder | None = None):
         from mcap.writer import Writer
 
+        if recorder is not None and not isinstance(recorder, TrackRecorder):
+            raise TrackLogError(f"recorder: expected a TrackRecorder or None, got {type(recorder).__name__}")
+        self.recorder = TrackRecorder() if recorder is None and path is None else recorder
         self.origin = check_origin(origin)
         if metadata is not None and not isinstance(metadata, dict):
             raise TrackLogError(f"metadata: expected a dict, got {type(metadata).__name__}")
@@ -205,7 +249,7 @@ class TrackLogger:
             raise TrackLogError(f"scene_every={scene_every!r} is invalid: must be an int >= 1")
         if not (isinstance(flush_interval_s, (int, float)) and flush_interval_s >= 0):
             raise TrackLogError(f"flush_interval_s={flush_interval_s!r} is invalid: must be a number >= 0")
-        self.path = os.fspath(path)
+        self.path = None if path is None else os.fspath(path)
         self.user_metadata = dict(metadata or {})
         try:
             json.dumps(self.user_metadata)
@@ -215,12 +259,16 @@ class TrackLogger:
         self.max_scenarios = max_scenarios
         self.scene, self.location, self.scene_every = bool(scene), bool(location), scene_every
         self.flush_interval_s = float(flush_interval_s)
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size)
-        self._writer.start(profile="", library=f"{FORMAT}/{VERSION}")
-        self._schema_ids = {name: self._writer.register_schema(name, "jsonschema", json.dumps(s).encode())
-                            for name, s in fs.SCHEMAS.items()}
+        self._file = self._writer = None
+        if self.path is None:
+            self.scene = self.location = False     # nothing to draw into
+        else:
+            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+            self._file = open(self.path, "wb")
+            self._writer = Writer(self._file, chunk_size=chunk_size)
+            self._writer.start(profile="", library=f"{FORMAT}/{VERSION}")
+            self._schema_ids = {name: self._writer.register_schema(name, "jsonschema", json.dumps(s).encode())
+                                for name, s in fs.SCHEMAS.items()}
         self._channels = {}
         self._metadata_written = False
         self._closed = False
@@ -240,12 +288,14 @@ class TrackLogger:
         return cid
 
     def _write(self, topic, schema, ns, msg):
+        if self._writer is None:
+            return
         cid = self._channel(topic, schema)
         self._writer.add_message(cid, ns, json.dumps(msg, separators=(",", ":"), allow_nan=False).encode(), ns)
 
     def flush(self):
         """Close the current chunk and push everything written so far to the file."""
-        if not self._closed:
+        if not self._closed and self._writer is not None:
             self._writer.flush()
             self._last_flush = time.monotonic()
 
@@ -271,7 +321,8 @@ class TrackLogger:
             meta["seed"] = str(ss.seed)
         if "seed" in self.user_metadata:
             meta["seed"] = str(self.user_metadata["seed"])
-        self._writer.add_metadata("fe3lite.run", meta)
+        if self._writer is not None:
+            self._writer.add_metadata("fe3lite.run", meta)
         self._metadata_written = True
         cfg = sim.config
         self._nmac_r, self._nmac_h, self._lookahead = cfg.nmac_radius_m, cfg.nmac_height_m, cfg.lookahead_s
@@ -345,6 +396,8 @@ class TrackLogger:
                 "relative_heading_deg": labels["relative_heading_deg"] if labels else round(rel, 6),
                 "nmac_radius_m": self._nmac_r, "nmac_height_m": self._nmac_h, "lookahead_s": self._lookahead}
         self._write("/run/scenarios", "fe3lite.ScenarioInfo", t0, info)
+        if self.recorder is not None:
+            self.recorder.start(sid, s)
         if self.scene:
             self._static_scene(sid, t0, s)
         # the approach, flown inside reset: straight route legs at constant ground speed
@@ -399,6 +452,8 @@ class TrackLogger:
         msg.update({k: _num(vals[k]) for k in fs.SAMPLE_STATE_COLUMNS})
         self._write(f"/scenarios/{sid:04d}/state", "fe3lite.TrackSample", ns, msg)
         self.samples_written += 1
+        if self.recorder is not None:
+            self.recorder.add(sid, vals, phase, interpolated)
         prev = self._prev.get(r)
         n = 0 if prev is None else prev["n"] + 1
         pos = (float(vals["own_x"]), float(vals["own_y"]), float(vals["own_alt"]),
@@ -544,6 +599,8 @@ class TrackLogger:
         if self._closed:
             return
         self._closed = True
+        if self._writer is None:
+            return
         try:
             self._writer.finish()
         finally:

@@ -315,26 +315,15 @@ def _to_device(obj, device):
 
 
 def first_scenario_tracks(val_set, cfg, policy, device) -> dict:
-    """Tracks of validation scenario 0 under the policy (for the Fig 9 equivalent)."""
+    """Tracks of validation scenario 0 under the policy (for the Fig 9 equivalent): the samples
+    the MCAP track logger writes (``fe3lite.tracklog.TrackRecorder``), approach included."""
+    from fe3lite import tracklog
+
     sim = fe3lite.Simulator(1, cfg.sim, device=device)
-    rows = []
-
-    def hook(kind, s, n):
-        if kind == "end":
-            return
-        st = s.state[0].cpu().numpy()
-        # reset leaves the pair at the connection; each "step" point ends a connected segment
-        rows.append((st[S.time_s], st[S.own_x], st[S.own_y], st[S.intr_x], st[S.intr_y], st[S.offset_deg],
-                     kind in ("reset", "step")))
-
-    rollout.run(sim, val_set.select([0]), policy, flyout=True, on_event=hook)
-    t = val_set.table[0]
-    # the routes were flown straight from the origins up to the connection
-    rows.insert(0, (0.0, t[S.own_x0], t[S.own_y0], t[S.intr_x0], t[S.intr_y0], 0.0, False))
-    a = np.array(rows, dtype=np.float64)
-    return {"time_s": a[:, 0], "own_xy": a[:, 1:3], "intr_xy": a[:, 3:5], "offset_deg": a[:, 5],
-            "connected": a[:, 6] > 0, "own_dest": t[[S.own_xd, S.own_yd]], "intr_dest": t[[S.intr_xd, S.intr_yd]],
-            "own_start": t[[S.own_x0, S.own_y0]], "intr_start": t[[S.intr_x0, S.intr_y0]]}
+    first = val_set.select([0])
+    with tracklog.TrackLogger(None, scenarios=first) as log:
+        rollout.run(sim, first, policy, flyout=True, on_event=log)
+    return log.recorder.tracks(0)
 
 
 def train(cfg: TrainConfig, out_dir=None, *, resume=False, progress=True) -> dict:
