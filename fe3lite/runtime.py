@@ -11,6 +11,8 @@ CPU under a ``cuda`` label. Taichi always opens the first visible GPU, so the si
 device is ``cuda:0``; pick another GPU with ``CUDA_VISIBLE_DEVICES``.
 """
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass
 
@@ -58,19 +60,22 @@ def init(arch: str = "auto", *, cpu_threads: int | None = None, debug: bool = Fa
     # fast_math off: results must not depend on how LLVM vectorises a given batch size
     kwargs = dict(default_fp=ti.f32, default_ip=ti.i32, fast_math=False, debug=debug,
                   log_level=ti.WARN, offline_cache=True)
-    if want == "cuda":
-        device = _cuda_device()
-        try:
-            ti.init(arch=ti.cuda, enable_fallback=False, **kwargs)
-        except RuntimeError as e:
-            raise RuntimeError(_no_taichi_cuda(str(e))) from None
-        chosen = _taichi_arch()
-        if chosen != "cuda":
-            raise RuntimeError(_no_taichi_cuda(f"Taichi started on {chosen!r}"))
-    else:
-        ti.init(arch=ti.cpu, cpu_max_num_threads=threads, **kwargs)
-        device = torch.device("cpu")
-        chosen = _taichi_arch()
+    quiet = os.environ.get("ENABLE_TAICHI_HEADER_PRINT", "0").lower() in ("false", "0", "f")
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        # ti.init prints "[Taichi] Starting on arch=..." unconditionally; quiet with the banner
+        if want == "cuda":
+            device = _cuda_device()
+            try:
+                ti.init(arch=ti.cuda, enable_fallback=False, **kwargs)
+            except RuntimeError as e:
+                raise RuntimeError(_no_taichi_cuda(str(e))) from None
+            chosen = _taichi_arch()
+            if chosen != "cuda":
+                raise RuntimeError(_no_taichi_cuda(f"Taichi started on {chosen!r}"))
+        else:
+            ti.init(arch=ti.cpu, cpu_max_num_threads=threads, **kwargs)
+            device = torch.device("cpu")
+            chosen = _taichi_arch()
     _runtime = Runtime(backend=want, device=device, taichi_version=".".join(map(str, ti.__version__)),
                        cpu_threads=threads, taichi_arch=chosen)
     return _runtime

@@ -15,33 +15,36 @@ from fe3lite.layout import Phase
 from tracklog_helpers import PARAMS, SEED, mixed_policy
 
 
-def _state_messages(path):
+def _segments(path):
+    """scenario -> its TrackSegment columns concatenated, as the file holds them."""
     out = {}
     with open(path, "rb") as f:
         for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
-            if ch.topic.endswith("/state"):
+            if ch.topic.endswith("/track"):
                 d = json.loads(m.data)
                 out.setdefault(d["scenario"], []).append(d)
-    return out
+    return {sid: {k: [v for d in sorted(segs, key=lambda d: d["segment"]) for v in d[k]]
+                  for k in ("time_s", "own_x", "own_y", "intr_x", "intr_y", "offset_deg", "phase", "interpolated")}
+            for sid, segs in out.items()}
 
 
 def test_recorder_holds_the_samples_the_log_writes(tmp_path):
     scen = fe3lite.generate("paper", 4, seed=SEED, params=PARAMS)
     rec = tracklog.TrackRecorder()
     path = os.path.join(tmp_path, "t.mcap")
-    with tracklog.TrackLogger(path, scenarios=scen, recorder=rec, scene=False, location=False) as log:
+    with tracklog.TrackLogger(path, scenarios=scen, recorder=rec, flush_interval_s=0) as log:
         rollout.run(fe3lite.Simulator(3), scen, mixed_policy, flyout=True, on_event=log)
-    written = _state_messages(path)
+    written = _segments(path)
     assert rec.scenarios == sorted(written) == [0, 1, 2, 3]
-    for sid, msgs in written.items():
-        tr = rec.tracks(sid)
-        assert len(tr["time_s"]) == len(msgs) > 10
-        for col, key, j in (("time_s", "time_s", None), ("own_xy", "own_x", 0), ("own_xy", "own_y", 1),
-                            ("intr_xy", "intr_x", 0), ("intr_xy", "intr_y", 1), ("offset_deg", "offset_deg", None)):
-            got = tr[col] if j is None else tr[col][:, j]
-            np.testing.assert_allclose(got, [m[key] for m in msgs], rtol=1e-6, atol=1e-3, err_msg=f"{sid} {key}")
-        assert [Phase.NAMES[p] for p in tr["phase"]] == [m["phase"] for m in msgs]
-        assert tr["interpolated"].tolist() == [m["interpolated"] for m in msgs]
+    for sid, cols in written.items():
+        tr, c = rec.tracks(sid), rec.samples(sid)
+        assert len(tr["time_s"]) == len(cols["time_s"]) > 10
+        for key in ("time_s", "own_x", "own_y", "intr_x", "intr_y", "offset_deg"):
+            # the file keeps positions to the centimetre and times to the millisecond
+            np.testing.assert_allclose(c[key], cols[key], rtol=0, atol=0.006, err_msg=f"{sid} {key}")
+        np.testing.assert_array_equal(tr["own_xy"][:, 0], c["own_x"])
+        assert [Phase.NAMES[p] for p in tr["phase"]] == cols["phase"]
+        assert tr["interpolated"].tolist() == cols["interpolated"]
         assert tr["connected"].any() and not tr["connected"][tr["interpolated"]].any()
         np.testing.assert_allclose(tr["own_start"], tr["own_xy"][0], atol=1e-3)
 
