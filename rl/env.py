@@ -14,8 +14,9 @@ with the same interface). One ``step`` is one kernel launch for all rows.
 | ``valid`` | (B,) bool | this row carried a real transition in this step |
 | ``scenario`` | (B,) int64 | index of the scenario in the env's scenario table (-1: idle) |
 
-Scenario schedule (an ``rl.schedule.Schedule`` with ``assign="shared"``). ``schedule="cycle"`` hands scenarios 0, 1, 2, ... (mod N) to rows as they
-reset, forever. ``schedule="epoch"`` runs each scenario of the table once per epoch
+Scenario schedule (``rl.schedule.Schedule``, ``assign="shared"``: the rows being reset take
+the next scenarios in row order). ``schedule="cycle"`` hands scenarios 0, 1, 2, ... (mod N) to
+rows as they reset, forever. ``schedule="epoch"`` runs each scenario of the table once per epoch
 (``start_epoch()``); rows with nothing left to run are *idle*: their steps are flagged
 ``valid=False`` and ``truncated=True`` so that TorchRL resets them, and training code drops
 them before the replay buffer. Scenarios whose conflict is never detected are counted in

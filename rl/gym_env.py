@@ -17,7 +17,8 @@ observations), so what a caller keeps is never overwritten by a later step.
 | truncated | agent time >= ``SimConfig.agent_time_limit_s`` or simulated time >= ``sim_time_limit_s`` |
 | initial state | the scenario flown along both routes to the first detection of its conflict (SPEC 3); a scenario whose conflict is never detected (phase ``NO_CONFLICT``) is skipped and the next one of the stream is used (``info["skipped_no_conflict"]`` counts them) |
 
-Scenario streams (deterministic for a seed):
+Scenario streams (deterministic for a seed; an ``rl.schedule.Schedule`` with
+``assign="strided"``, the same scheduler as ``rl.env``):
 
 - generated (default): the ``"paper"`` generator with ``params``. ``Fe3liteGymEnv`` seeded with s
   plays scenario k of ``fe3lite.generate("paper", ..., seed=s)`` in its k-th episode;
