@@ -14,13 +14,12 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 import taichi as ti
 
 from .layout import FLAGS, OBS, STATE, F, Phase, S
-from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, TIME_EPS_S, P
+from .params import EPS_DIST_M, EPS_V2, OBS_BOUNDS, OFFSET_TABLE, TIME_EPS_S, P
 from .power import DRAG_PASSES, NEWTON_ITERATIONS
 
 vec2 = ti.math.vec2
 INF = ti.math.inf
-OBS_LO = [c.low for c in OBS.columns]
-OBS_HI = [c.high for c in OBS.columns]
+N_OBS = len(OBS)
 N_STATE = len(STATE)
 N_FLAGS = len(FLAGS)
 
@@ -107,7 +106,7 @@ def rotate(u, c, s):
 
 @ti.func
 def cpa_detect(r, v, dz, dvz, radius, height, lookahead, broadcast):
-    """State-based detection (SPEC 3, BlueSky's maths) for relative position r = p_i - p_o and
+    """State-based detection (docs/spec.md §3, BlueSky's maths) for relative position r = p_i - p_o and
     relative velocity v = v_i - v_o; dz, dvz vertical. Returns t_cpa, d_cpa, t_in, t_out, conflict."""
     vv = v.dot(v)
     t_cpa = 0.0
@@ -361,7 +360,7 @@ def direct_leg(state: ti.template(), i):
 
 @ti.func
 def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi):
-    """SPEC 3 'resolved': flying direct now, the predicted minimum horizontal distance to the
+    """docs/spec.md §3 'resolved': flying direct now, the predicted minimum horizontal distance to the
     intruder until the ownship arrives (or the intruder leaves) is >= R_nmac (1 + margin)."""
     clear = True
     vertical = ti.abs(state[i, S.intr_alt] - state[i, S.own_alt]) < prm[P.nmac_height]
@@ -383,8 +382,9 @@ def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.temp
 
 
 @ti.func
-def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
-    """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled."""
+def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
+    """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled
+    by the configured bounds (params.OBS_BOUNDS)."""
     u = vec2(state[i, S.route_ux], state[i, S.route_uy])
     n = vec2(u[1], -u[0])
     mir = state[i, S.mirror]
@@ -392,7 +392,7 @@ def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
     po, _ = _own(state, i)
     pi, _ = _intr(state, i)
     rel_o = po - cp
-    # SPEC 4.1: the ownship's predicted position at the CPA (its current one if the CPA is past);
+    # docs/spec.md §4.1: the ownship's predicted position at the CPA (its current one if the CPA is past);
     # not cut at the look-ahead, which would move it short of the conflict on first detection
     at_cpa = po + vo * ti.max(t_cpa, 0.0) - cp
     rel = pi - po
@@ -404,15 +404,16 @@ def write_obs(state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
         mir * rel.dot(n), rel.dot(u),
         mir * relv.dot(n), relv.dot(u),
     ])
-    for k in ti.static(range(len(OBS_LO))):
-        x = 2.0 * (feats[k] - OBS_LO[k]) / (OBS_HI[k] - OBS_LO[k]) - 1.0
+    for k in ti.static(range(N_OBS)):
+        lo = prm[OBS_BOUNDS + 2 * k]
+        x = 2.0 * (feats[k] - lo) / (prm[OBS_BOUNDS + 2 * k + 1] - lo) - 1.0
         obs[i, k] = ti.min(ti.max(x, -1.0), 1.0)
 
 
 @ti.func
 def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_row(prm, state, flags, i)
-    write_obs(state, obs, i, t_cpa, vo, vi)
+    write_obs(prm, state, obs, i, t_cpa, vo, vi)
     return conflict, vi
 
 
@@ -496,6 +497,7 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
             va = state[i, S.own_airspeed]
             cmd = wind_heading(rotate(u, oc, osn), w, va)
             d0 = state[i, S.dist_to_dest_m]
+            _vg0, t_togo0 = direct_leg(state, i)
             energy, nmac, min_r2 = advance(prm, state, flags, i, False, cmd, True)
             d1 = state[i, S.dist_to_dest_m]
             steps = flags[i, F.steps] + 1
@@ -523,9 +525,11 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                 truncated = 1
             e_unit = prm[P.energy_unit]
             reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
+            _vg, t_direct = direct_leg(state, i)
+            if prm[P.w_energy_to_go] != 0.0:      # energy-to-go potential: the step terms telescope
+                reward += prm[P.w_energy_to_go] * state[i, S.own_power_w] * (t_direct - t_togo0) / e_unit
             extra = 0.0
             if terminated != 0 or truncated != 0:
-                _vg, t_direct = direct_leg(state, i)
                 extra = state[i, S.own_energy_j] + state[i, S.own_power_w] * t_direct - state[i, S.route_energy_j]
                 flags[i, F.phase] = Phase.ENDED
                 state[i, S.end_time_s] = state[i, S.time_s]

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from . import units
+from .layout import OBS
 
 
 class ConfigError(ValueError):
@@ -74,31 +75,73 @@ class PowerConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward of SPEC 4.4 (memorandum Eq. 6, 7, Table 3).
+    """The reward (docs/spec.md §4.4; every named reward and its derivation: docs/rewards.md).
 
-    Step: ``w_energy * dE_s/energy_unit_j + w_progress * dd_OD/distance_unit_m``.
+    Step: ``w_energy * dE_s/energy_unit_j + w_progress * dd_OD/distance_unit_m
+    + w_energy_to_go * d(E_to_go)/energy_unit_j``, where ``E_to_go`` is the energy of the straight
+    direct leg from where the ownship is (cruise power x time to the destination).
     Terminal: ``terminal_base + w_late * [t_c < late_threshold_s] + w_extra_energy * dE_t/energy_unit_j
     + w_nmac * [NMAC]``.
+
+    ``name`` labels the weights: ``RewardConfig.named(NAME)`` (or ``--set sim.reward=NAME``) fills
+    every weight from ``REWARDS[NAME]``. The default is ``energy``: the step terms telescope to
+    ``-dE_t / energy_unit_j`` over an episode and an NMAC costs more than any manoeuvre, so the
+    best policy is the safe manoeuvre of least whole-flight energy.
     """
 
-    w_energy: float = -0.002
-    w_progress: float = 0.001
-    terminal_base: float = 0.75
-    w_late: float = -0.5
+    name: str = "energy"
+    w_energy: float = -1.0
+    w_progress: float = 0.0
+    terminal_base: float = 0.0
+    w_late: float = 0.0
     late_threshold_s: float = 60.0
-    w_extra_energy: float = -0.001
-    w_nmac: float = 0.0
-    energy_unit_j: float = units.J_PER_KJ
+    w_extra_energy: float = 0.0
+    w_nmac: float = -50.0
+    energy_unit_j: float = 100.0
     distance_unit_m: float = 1.0
+    w_energy_to_go: float = -1.0
 
     def __post_init__(self):
-        _finite(self, "w_energy", "w_progress", "terminal_base", "w_late", "w_extra_energy", "w_nmac")
+        _check(isinstance(self.name, str) and (self.name in REWARDS or self.name == "custom"), "RewardConfig.name",
+               self.name, f"one of {sorted(REWARDS)} or 'custom'")
+        _finite(self, "w_energy", "w_progress", "terminal_base", "w_late", "w_extra_energy", "w_nmac",
+                "w_energy_to_go")
         _finite_positive(self, "late_threshold_s", "energy_unit_j", "distance_unit_m")
+
+    @classmethod
+    def named(cls, name: str, **overrides) -> "RewardConfig":
+        """The named reward's weights (``REWARDS``), with optional field overrides."""
+        if name not in REWARDS:
+            raise ConfigError(f"reward {name!r} is unknown; available: {sorted(REWARDS)}")
+        return cls(**{**REWARDS[name], "name": name, **overrides})
+
+    def matches_name(self) -> bool:
+        """True when every weight is the named reward's (False once a weight is overridden)."""
+        if self.name not in REWARDS:
+            return False
+        return dataclasses.asdict(self) == dataclasses.asdict(RewardConfig.named(self.name))
+
+
+# The named rewards (docs/rewards.md). Each entry lists every weight.
+_PAPER = dict(w_energy=-0.002, w_progress=0.001, terminal_base=0.75, w_late=-0.5, late_threshold_s=60.0,
+              w_extra_energy=-0.001, w_nmac=0.0, energy_unit_j=units.J_PER_KJ, distance_unit_m=1.0,
+              w_energy_to_go=0.0)
+REWARDS = {
+    # memorandum Eq. 6, 7 and Table 3 exactly: energy in kJ, distance in m, no NMAC penalty
+    "paper": _PAPER,
+    # the memorandum's weights with the progress term in km and an NMAC penalty of -1
+    "paper-km": {**_PAPER, "w_nmac": -1.0, "distance_unit_m": 1000.0},
+    # exact energy accounting: -(dE_s + d(E_to_go)) / 100 J per step, -50 for an NMAC
+    "energy": dict(w_energy=-1.0, w_progress=0.0, terminal_base=0.0, w_late=0.0, late_threshold_s=60.0,
+                   w_extra_energy=0.0, w_nmac=-50.0, energy_unit_j=100.0, distance_unit_m=1.0,
+                   w_energy_to_go=-1.0),
+}
 
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Simulator configuration (SPEC 2-4). Defaults reproduce the memorandum."""
+    """Simulator configuration (docs/spec.md §2-4). Defaults reproduce the memorandum except the
+    reward: the default is the ``energy`` reward, ``RewardConfig.named("paper")`` the memorandum's."""
 
     decision_dt_s: float = 1.0
     substep_dt_s: float = 0.1
@@ -111,11 +154,15 @@ class SimConfig:
     agent_time_limit_s: float = 300.0
     sim_time_limit_s: float = 4100.0
     max_offset_deg: int = 45
-    offset_step_deg: int = 1
+    offset_step_deg: float = 1           # an int, or a fraction of a degree (finer actions, max 181)
     power: PowerConfig = field(default_factory=PowerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    # observation scaling: {column: [low, high]} replaces layout.OBS bounds (docs/simulator.md), e.g.
+    # {"rel_x": [-6000, 6000], "rel_y": [-6000, 6000]} to cover the 6000 m broadcast range
+    obs_bounds: tuple = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "obs_bounds", _obs_bounds(self.obs_bounds))
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")
@@ -126,11 +173,14 @@ class SimConfig:
                f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")
         _check(isinstance(self.resolution_margin, (int, float)) and 0 <= self.resolution_margin <= 10,
                "SimConfig.resolution_margin", self.resolution_margin, "in [0, 10]")
-        for n_ in ("max_offset_deg", "offset_step_deg"):
-            v = getattr(self, n_)
-            _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"SimConfig.{n_}", v, "a positive int")
-        _check(self.max_offset_deg <= 90 and self.max_offset_deg % self.offset_step_deg == 0,
-               "SimConfig.max_offset_deg", self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
+        v = self.max_offset_deg
+        _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "SimConfig.max_offset_deg", v, "a positive int")
+        v = self.offset_step_deg
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+               "SimConfig.offset_step_deg", v, "a number > 0")
+        half = self.max_offset_deg / self.offset_step_deg
+        _check(self.max_offset_deg <= 90 and abs(half - round(half)) < 1e-9, "SimConfig.max_offset_deg",
+               self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
         _check(isinstance(self.power, PowerConfig), "SimConfig.power", self.power, "a PowerConfig")
         _check(isinstance(self.reward, RewardConfig), "SimConfig.reward", self.reward, "a RewardConfig")
 
@@ -139,15 +189,49 @@ class SimConfig:
         return round(self.decision_dt_s / self.substep_dt_s)
 
     @property
+    def center_action(self) -> int:
+        """Index of the zero offset (fly the route heading)."""
+        return round(self.max_offset_deg / self.offset_step_deg)
+
+    @property
     def n_actions(self) -> int:
-        return 2 * self.max_offset_deg // self.offset_step_deg + 1
+        return 2 * self.center_action + 1
 
     def offset_deg(self, action_index):
         """Heading offset (deg, positive = right/clockwise) of an action index."""
-        return (action_index - self.max_offset_deg // self.offset_step_deg) * self.offset_step_deg
+        return (action_index - self.center_action) * self.offset_step_deg
+
+    def observation_bounds(self) -> list:
+        """(low, high) of every observation column, layout.OBS order, with obs_bounds applied."""
+        over = dict(self.obs_bounds)
+        return [over.get(c.name, (c.low, c.high)) for c in OBS.columns]
 
     def replace(self, **changes) -> "SimConfig":
         return dataclasses.replace(self, **changes)
+
+
+def _obs_bounds(value) -> tuple:
+    """obs_bounds as a sorted tuple of (column, (low, high)); accepts a mapping or pairs."""
+    name = "SimConfig.obs_bounds"
+    allowed = "a mapping of observation columns to [low, high], e.g. {'rel_y': [-6000, 6000]}"
+    if isinstance(value, dict):
+        items = list(value.items())
+    elif isinstance(value, (list, tuple)) and all(isinstance(x, (list, tuple)) and len(x) == 2 for x in value):
+        items = [tuple(x) for x in value]
+    else:
+        raise ConfigError(f"{name}={value!r} is invalid: must be {allowed}")
+    out = {}
+    for col, pair in items:
+        if col not in OBS.names:
+            raise ConfigError(f"{name}: {col!r} is not an observation column; columns: {list(OBS.names)}")
+        ok = (isinstance(pair, (list, tuple)) and len(pair) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pair))
+        if not ok or not pair[0] < pair[1]:
+            raise ConfigError(f"{name}[{col!r}]={pair!r} is invalid: must be [low, high], finite, low < high")
+        if col in out:
+            raise ConfigError(f"{name}: {col!r} is given twice")
+        out[col] = (float(pair[0]), float(pair[1]))
+    return tuple(sorted(out.items()))
 
 
 def to_dict(cfg) -> dict:
@@ -163,6 +247,9 @@ def from_dict(cls, data: dict):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(fields)}")
+    if cls is RewardConfig and "name" not in data:
+        # written before rewards had names: weights as given, and no energy-to-go term
+        data = {"name": "custom", "w_energy_to_go": 0.0, **data}
     kwargs = {}
     for k, v in data.items():
         sub = {"power": PowerConfig, "reward": RewardConfig}.get(k) if cls is SimConfig else None

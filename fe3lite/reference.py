@@ -24,7 +24,7 @@ import numpy as np
 
 from .config import SimConfig
 from .layout import FLAGS, OBS, OBS_DIM, SCENARIO, STATE, F, Phase, S, buffer_column
-from .params import EPS_DIST_M, EPS_V2, OFFSET_TABLE, POWER_NAMES, TIME_EPS_S, P, pack
+from .params import EPS_DIST_M, EPS_V2, OBS_BOUNDS, OFFSET_TABLE, POWER_NAMES, TIME_EPS_S, P, pack
 from .power import power_parts_from_values
 from .scenarios import ScenarioSet, validate_table
 from .units import NMAC_HEIGHT_M
@@ -78,7 +78,7 @@ def rotate(u, c, s):
 
 
 def cpa_detect(r, v, dz, dvz, radius, height, lookahead, broadcast):
-    """State-based detection (SPEC 3) for relative position r = p_i - p_o and relative velocity
+    """State-based detection (docs/spec.md §3) for relative position r = p_i - p_o and relative velocity
     v = v_i - v_o (arrays, last axis 2); dz, dvz vertical (broadcastable). Vectorised.
 
     Returns t_cpa, d_cpa, t_in, t_out, conflict (float64 arrays and a bool array)."""
@@ -327,7 +327,7 @@ def direct_leg(st):
 
 
 def line_of_sight_clear(prm, st, fl, vi):
-    """SPEC 3 'resolved': flying direct now, the predicted minimum horizontal distance to the
+    """docs/spec.md §3 'resolved': flying direct now, the predicted minimum horizontal distance to the
     intruder until the ownship arrives (or the intruder leaves) is >= R_nmac (1 + margin)."""
     clear = True
     vertical = abs(st[S.intr_alt] - st[S.own_alt]) < prm[P.nmac_height]
@@ -357,7 +357,7 @@ def observation_features(st, t_cpa, vo, vi):
     po, _ = _own(st)
     pi, _ = _intr(st)
     rel_o = po - cp
-    at_cpa = po + vo * max(t_cpa, 0.0) - cp          # predicted position at the CPA (SPEC 4.1)
+    at_cpa = po + vo * max(t_cpa, 0.0) - cp          # predicted position at the CPA (docs/spec.md §4.1)
     rel = pi - po
     relv = vi - vo
     return np.array([
@@ -369,18 +369,21 @@ def observation_features(st, t_cpa, vo, vi):
     ])
 
 
-def scale_observation(feats):
-    """Scale Table-2 features to [-1, 1] by their bounds, clipped (works on any leading shape)."""
-    return np.clip(2.0 * (feats - OBS_LO) / (OBS_HI - OBS_LO) - 1.0, -1.0, 1.0)
+def scale_observation(feats, prm=None):
+    """Scale Table-2 features to [-1, 1] by their bounds, clipped (works on any leading shape);
+    the bounds of the parameter vector ``prm`` (params.OBS_BOUNDS), else layout.OBS's."""
+    lo, hi = (OBS_LO, OBS_HI) if prm is None else (prm[OBS_BOUNDS:OBS_BOUNDS + 2 * OBS_DIM:2],
+                                                     prm[OBS_BOUNDS + 1:OBS_BOUNDS + 2 * OBS_DIM:2])
+    return np.clip(2.0 * (feats - lo) / (hi - lo) - 1.0, -1.0, 1.0)
 
 
-def write_obs(st, ob, t_cpa, vo, vi):
-    ob[:] = scale_observation(observation_features(st, t_cpa, vo, vi))
+def write_obs(prm, st, ob, t_cpa, vo, vi):
+    ob[:] = scale_observation(observation_features(st, t_cpa, vo, vi), prm)
 
 
 def finish_detection(prm, st, fl, ob):
     conflict, t_cpa, vo, vi = detect_row(prm, st, fl)
-    write_obs(st, ob, t_cpa, vo, vi)
+    write_obs(prm, st, ob, t_cpa, vo, vi)
     return conflict, vi
 
 
@@ -454,6 +457,7 @@ def step_row(prm, st, fl, ob, action):
     va = st[S.own_airspeed]
     cmd = wind_heading(rotate(u, oc, osn), w, va)
     d0 = st[S.dist_to_dest_m]
+    _vg0, t_togo0 = direct_leg(st)
     energy, nmac, min_r2 = advance(prm, st, fl, False, cmd, True)
     d1 = st[S.dist_to_dest_m]
     steps = int(fl[F.steps]) + 1
@@ -481,9 +485,11 @@ def step_row(prm, st, fl, ob, action):
         truncated = 1
     e_unit = prm[P.energy_unit]
     reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
+    _vg, t_direct = direct_leg(st)
+    if prm[P.w_energy_to_go] != 0.0:
+        reward += prm[P.w_energy_to_go] * st[S.own_power_w] * (t_direct - t_togo0) / e_unit
     extra = 0.0
     if terminated != 0 or truncated != 0:
-        _vg, t_direct = direct_leg(st)
         extra = st[S.own_energy_j] + st[S.own_power_w] * t_direct - st[S.route_energy_j]
         fl[F.phase] = Phase.ENDED
         st[S.end_time_s] = st[S.time_s]

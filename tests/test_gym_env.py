@@ -365,3 +365,34 @@ def test_docs_cleanrl_style_loop_runs():
     # NEXT_STEP: the reset step after each episode end (but the ends of the last step) stores nothing
     reset_steps = len(ns["returns"]) - int(ns["autoreset"].sum())
     assert ns["size"] == 150 * envs.num_envs - reset_steps
+
+
+def test_the_id_is_registered_when_gymnasium_was_only_probed_before_import():
+    """Libraries probe with ``importlib.util.find_spec("gymnasium")`` (TorchRL does) before anything
+    imports it; the registration made by ``import fe3lite`` must survive that probe."""
+    import subprocess
+    import sys
+
+    code = ("import importlib.util, fe3lite; assert importlib.util.find_spec('gymnasium'); import gymnasium; "
+            "print('fe3lite/Pairwise-v0' in gymnasium.registry)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "True", out.stderr
+
+
+def test_default_reward_ranks_resolving_above_colliding():
+    """The adapter's default reward (``energy``): on every scenario, holding the route into the
+    intruder returns less than the 15 deg and the 45 deg constant turns, which resolve."""
+    env = Fe3liteGymEnv()
+    assert env.config.reward.name == "energy"
+    for index in range(4):
+        returns = {}
+        for label, action in (("collide", 45), ("resolve_15", 60), ("resolve_45", 90)):
+            env.reset(seed=11, options={"index": index})
+            total, done, info = 0.0, False, {}
+            while not done:
+                _, r, term, trunc, info = env.step(action)
+                total += r
+                done = term or trunc
+            returns[label] = (total, info["nmac"], info["resolved"])
+        assert returns["collide"][1] and not returns["resolve_15"][1] and returns["resolve_45"][2]
+        assert returns["collide"][0] < returns["resolve_45"][0] < returns["resolve_15"][0] < 0.0
