@@ -222,10 +222,61 @@ def _keep_for_playback(t, own, intr, own_h, intr_h, tol_m=0.5, tol_deg=0.1):
     return keep
 
 
+class TrackRecorder:
+    """In-memory copy of the track samples a ``TrackLogger`` writes (the same samples, from the
+    same code, at full precision): pass ``recorder=TrackRecorder()`` to a logger, or use a logger
+    with ``path=None`` to record without writing a file. ``samples(sid)`` / ``tracks(sid)`` give
+    one scenario's samples as arrays, in time order."""
+
+    def __init__(self):
+        self._blocks = {}       # scenario index -> [(cols (k, C) SAMPLE_COLUMNS, phase (k,), interpolated (k,))]
+        self._ends = {}         # scenario index -> start / destination points
+
+    def start(self, sid, s):
+        self._ends[sid] = {"own_start": np.array([s[S.own_x0], s[S.own_y0]], dtype=np.float64),
+                           "own_dest": np.array([s[S.own_xd], s[S.own_yd]], dtype=np.float64),
+                           "intr_start": np.array([s[S.intr_x0], s[S.intr_y0]], dtype=np.float64),
+                           "intr_dest": np.array([s[S.intr_xd], s[S.intr_yd]], dtype=np.float64)}
+        self._blocks[sid] = []
+
+    def add(self, sid, block, phase, interpolated):
+        self._blocks[sid].append((np.array(block, dtype=np.float64), np.array(phase, dtype=np.int64),
+                                  np.array(interpolated, dtype=bool)))
+
+    @property
+    def scenarios(self):
+        return sorted(self._blocks)
+
+    def samples(self, sid) -> dict:
+        """Every ``SAMPLE_COLUMNS`` column of scenario ``sid``, plus phase and interpolated."""
+        if sid not in self._blocks:
+            raise TrackLogError(f"scenario {sid} was not recorded; recorded: {self.scenarios}")
+        b = self._blocks[sid]
+        cols = np.concatenate([x[0] for x in b]) if b else np.zeros((0, len(SAMPLE_COLUMNS)))
+        out = {k: cols[:, j] for j, k in enumerate(SAMPLE_COLUMNS)}
+        out["phase"] = np.concatenate([x[1] for x in b]) if b else np.zeros(0, np.int64)
+        out["interpolated"] = np.concatenate([x[2] for x in b]) if b else np.zeros(0, bool)
+        return out
+
+    def tracks(self, sid) -> dict:
+        """time_s, own_xy, intr_xy, offset_deg, phase, interpolated, connected (the agent was in
+        command: phase CONNECTED, or ENDED at the episode's last step) and the scenario's start
+        and destination points (the Fig 9 tracks)."""
+        c = self.samples(sid)
+        ph = c["phase"]
+        return {"time_s": c["time_s"], "own_xy": np.stack([c["own_x"], c["own_y"]], axis=1),
+                "intr_xy": np.stack([c["intr_x"], c["intr_y"]], axis=1), "offset_deg": c["offset_deg"],
+                "phase": ph, "interpolated": c["interpolated"],
+                "connected": (ph == Phase.CONNECTED) | (ph == Phase.ENDED), **self._ends[sid]}
+
+
 class TrackLogger:
     """Streaming MCAP writer of scenario tracks; an ``on_event`` hook for ``rollout.run``.
 
-    path: the .mcap file (parent folders are created; an existing file is replaced).
+    path: the .mcap file (parent folders are created; an existing file is replaced); None
+        writes no file and records into ``recorder`` only.
+    recorder: a ``TrackRecorder`` that keeps every sample in memory (``self.recorder``; with
+        ``path=None`` one is made).
     metadata: str -> JSON-able values saved in the ``fe3lite.run`` metadata record
         (e.g. run name, checkpoint, epoch, seed).
     origin: geodetic origin (lat deg, lon deg[, alt m]) of the scenario frame, for LocationFix.
@@ -249,9 +300,12 @@ class TrackLogger:
     def __init__(self, path, *, metadata: dict | None = None, origin=DEFAULT_ORIGIN, scenarios=None,
                  max_scenarios: int | None = None, first_index: int = 0, scene: bool = True,
                  location: bool = True, flush_interval_s: float = 1.0, chunk_size: int = 1024 * 1024,
-                 log_epoch_unix_s: float | None = None):
+                 log_epoch_unix_s: float | None = None, recorder: TrackRecorder | None = None):
         from mcap.writer import Writer
 
+        if recorder is not None and not isinstance(recorder, TrackRecorder):
+            raise TrackLogError(f"recorder: expected a TrackRecorder or None, got {type(recorder).__name__}")
+        self.recorder = TrackRecorder() if recorder is None and path is None else recorder
         self.origin = check_origin(origin)
         if metadata is not None and not isinstance(metadata, dict):
             raise TrackLogError(f"metadata: expected a dict, got {type(metadata).__name__}")
@@ -266,7 +320,7 @@ class TrackLogger:
         if not (isinstance(log_epoch_unix_s, (int, float)) and math.isfinite(log_epoch_unix_s)
                 and 0 <= log_epoch_unix_s < 2 ** 33):
             raise TrackLogError(f"log_epoch_unix_s={log_epoch_unix_s!r} is invalid: must be Unix seconds >= 0")
-        self.path = os.fspath(path)
+        self.path = None if path is None else os.fspath(path)
         self.user_metadata = dict(metadata or {})
         try:
             json.dumps(self.user_metadata)
@@ -277,12 +331,16 @@ class TrackLogger:
         self.scene, self.location = bool(scene), bool(location)
         self.flush_interval_s = float(flush_interval_s)
         self.log_epoch_unix_s = float(log_epoch_unix_s)
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size)
-        self._writer.start(profile="", library=f"{FORMAT}/{VERSION}")
-        self._schema_ids = {name: self._writer.register_schema(name, "jsonschema", json.dumps(s).encode())
-                            for name, s in fs.SCHEMAS.items()}
+        self._file = self._writer = None
+        if self.path is None:
+            self.scene = self.location = False      # no file to draw into
+        else:
+            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+            self._file = open(self.path, "wb")
+            self._writer = Writer(self._file, chunk_size=chunk_size)
+            self._writer.start(profile="", library=f"{FORMAT}/{VERSION}")
+            self._schema_ids = {name: self._writer.register_schema(name, "jsonschema", json.dumps(s).encode())
+                                for name, s in fs.SCHEMAS.items()}
         self._channels = {}
         self._metadata_written = False
         self._closed = False
@@ -302,6 +360,8 @@ class TrackLogger:
         return cid
 
     def _write(self, topic, schema, ns, msg):
+        if self._writer is None:
+            return
         cid = self._channel(topic, schema)
         self._writer.add_message(cid, ns, _ENCODE(msg), ns)
 
@@ -310,7 +370,8 @@ class TrackLogger:
         if not self._closed:
             if self._batch >= 0:
                 self._write_segments(final=False)
-            self._writer.flush()
+            if self._writer is not None:
+                self._writer.flush()
             self._last_flush = time.monotonic()
 
     def _write_run_metadata(self, sim):
@@ -332,7 +393,8 @@ class TrackLogger:
             meta["seed"] = str(ss.seed)
         if "seed" in self.user_metadata:
             meta["seed"] = str(self.user_metadata["seed"])
-        self._writer.add_metadata("fe3lite.run", meta)
+        if self._writer is not None:
+            self._writer.add_metadata("fe3lite.run", meta)
         self._metadata_written = True
         cfg = sim.config
         self._nmac_r, self._nmac_h, self._lookahead = cfg.nmac_radius_m, cfg.nmac_height_m, cfg.lookahead_s
@@ -443,6 +505,8 @@ class TrackLogger:
                 "relative_heading_deg": labels["relative_heading_deg"] if labels else round(rel, 6),
                 "nmac_radius_m": self._nmac_r, "nmac_height_m": self._nmac_h, "lookahead_s": self._lookahead}
         self._write("/run/scenarios", "fe3lite.ScenarioInfo", t0, info)
+        if self.recorder is not None:
+            self.recorder.start(sid, s)
         if self.scene:
             self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", t0,
                         {"deletions": [], "entities": self._static_entities(sid, _stamp(t0), s)})
@@ -534,7 +598,10 @@ class TrackLogger:
             if not sel.any():
                 continue
             block = cols[sel, r]
-            self._segment_messages(r, block, phase[sel, r], action[sel, r], interp[sel, r])
+            if self.recorder is not None:
+                self.recorder.add(int(self._ids[r]), block, phase[sel, r], interp[sel, r])
+            if self._writer is not None:
+                self._segment_messages(r, block, phase[sel, r], action[sel, r], interp[sel, r])
             self._segment[r] += 1
 
     def _segment_messages(self, r, block, phase, action, interp):
@@ -668,7 +735,8 @@ class TrackLogger:
                             {"deletions": [], "entities": [ent]})
         self._end_s = self._base_s + t_end
         self._next_scenario += self._rows
-        self._writer.flush()
+        if self._writer is not None:
+            self._writer.flush()
         self._last_flush = time.monotonic()
 
     # -------------------------------------------------------------- closing ---
@@ -681,10 +749,11 @@ class TrackLogger:
                 self._write_segments(final=False)
         finally:
             self._closed = True
-            try:
-                self._writer.finish()
-            finally:
-                self._file.close()
+            if self._writer is not None:
+                try:
+                    self._writer.finish()
+                finally:
+                    self._file.close()
 
     def __enter__(self):
         return self
