@@ -99,9 +99,6 @@ def register():
     return ENV_ID
 
 
-register()   # this module has imported gymnasium: make sure the id is there (idempotent)
-
-
 def _observation_space():
     return spaces.Box(low=-1.0, high=1.0, shape=(OBS_DIM,), dtype=np.float32)
 
