@@ -113,10 +113,10 @@ def test_the_repository_stands_on_its_own():
     tracked = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True).stdout.split()
     if not tracked:                                   # not a git checkout (an unpacked sdist): what is here
         tracked = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and ".venv" not in p.parts]
-    files = [root / f for f in tracked if f.endswith((".py", ".md", ".c", ".toml", ".sh", ".yaml", ".json"))
-             and f != "tests/test_sim_docs.py"]
-    outside = re.compile(r"\.\./shared|shared/(spec|notes|seed)|SPEC\.md|power_model\.md|STACK\.md|\bSPEC \d|"
-                         r"\bSPEC §|issue #\d")
+    files = [root / f for f in tracked if f.endswith((".py", ".md", ".c", ".toml", ".sh", ".yaml", ".json"))]
+    spec, shared = "SPEC", "shared"          # spelled apart, so that this line does not match itself
+    outside = re.compile(rf"\.\./{shared}|{shared}/(spec|notes|seed)|{spec}\.md|power_model\.md|STACK\.md|"
+                         rf"\b{spec} \d|\b{spec} §|issue #\d")
     found = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files if p.is_file()
              for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if outside.search(line)]
     assert not found, "references to material outside the repository:\n" + "\n".join(found)

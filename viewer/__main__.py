@@ -14,7 +14,6 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 
 from .log import LogError, read_log
 
@@ -96,14 +95,9 @@ def main(argv=None) -> int:
             print(f"viewer: warning: {w}", file=sys.stderr)
         print(f"viewer: {len(viewer.log.scenarios)} scenarios from {args.file}", flush=True)
         print(f"viewer: serving on {viewer.url}  (Ctrl-C to stop)", flush=True)
-        try:
-            t0 = time.monotonic()
-            while args.exit_after is None or time.monotonic() - t0 < args.exit_after:
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            viewer.stop()
+        from .app import serve_until
+
+        serve_until(viewer, args.exit_after)
         return 0
     except LogError as e:
         print(f"viewer: error: {e}", file=sys.stderr)

@@ -50,6 +50,18 @@ def open_server(host: str, port: int):
     return server
 
 
+def serve_until(viewer, exit_after_s=None):
+    """Keep ``viewer`` serving until Ctrl-C (or ``exit_after_s`` seconds), then stop it."""
+    t0 = time.monotonic()
+    try:
+        while exit_after_s is None or time.monotonic() - t0 < exit_after_s:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+
+
 class Viewer:
     """Serves one log; ``sessions`` maps viser client ids to the tabs' ``Session`` objects."""
 

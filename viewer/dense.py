@@ -230,7 +230,6 @@ def serve_dense(path, *, host="127.0.0.1", port=8080, time_s=None) -> DenseViewe
 def main_dense(args) -> int:
     """``python -m viewer`` on a dense log: --list, --png, or serve (the same options)."""
     import sys
-    import time
 
     log = read_dense_log(args.file)
     if log.truncated:
@@ -251,12 +250,7 @@ def main_dense(args) -> int:
         raise LogError(f"cannot listen on {args.host}:{args.port} ({e.strerror or e})") from None
     print(f"viewer: {log.summary()}", flush=True)
     print(f"viewer: serving on {viewer.url}  (Ctrl-C to stop)", flush=True)
-    try:
-        t0 = time.monotonic()
-        while args.exit_after is None or time.monotonic() - t0 < args.exit_after:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.stop()
+    from .app import serve_until
+
+    serve_until(viewer, args.exit_after)
     return 0
