@@ -200,6 +200,17 @@ def write_obs(ac: ti.template(), obs: ti.template(), i, j, t_cpa, t_in, lookahea
 
 
 # ------------------------------------------------------------------ kernels ---------
+@ti.func
+def bin_aircraft(prm: ti.template(), ac: ti.template(), acf: ti.template(), idx: ti.template(),
+                 grid: ti.template(), i, nx):
+    """An airborne aircraft's cell into idx[i, 0], counted in grid[c, 1] (the counting sort's first pass)."""
+    if acf[i, AF.airborne] == 1:
+        cx, cy = cell_of(prm, vec2(ac[i, AI.x], ac[i, AI.y]))
+        c = cy * nx + cx
+        idx[i, 0] = c
+        ti.atomic_add(grid[c, 1], 1)
+
+
 @ti.kernel
 def bin_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, idx: i32_2d, grid: i32_2d):
     """Cell of every airborne aircraft (-1 on the ground) and the per-cell counts (at reset)."""
@@ -208,11 +219,7 @@ def bin_kernel(prm: f32_1d, ac: f32_2d, acf: i32_2d, idx: i32_2d, grid: i32_2d):
         grid[c, 1] = 0
     for i in range(ac.shape[0]):
         idx[i, 0] = -1
-        if acf[i, AF.airborne] == 1:
-            cx, cy = cell_of(prm, vec2(ac[i, AI.x], ac[i, AI.y]))
-            c = cy * nx + cx
-            idx[i, 0] = c
-            ti.atomic_add(grid[c, 1], 1)
+        bin_aircraft(prm, ac, acf, idx, grid, i, nx)
 
 
 @ti.kernel
@@ -521,11 +528,7 @@ def advance_one(prm: ti.template(), ptab: ti.template(), ac: ti.template(), acf:
         if ac[i, AI.ground_s] <= 0.0:
             spawn(prm, ptab, ac, acf, i, seed, 0.0)
             ti.atomic_add(met[MI.spawned], ti.i64(1))
-    if acf[i, AF.airborne] == 1:
-        cx, cy = cell_of(prm, vec2(ac[i, AI.x], ac[i, AI.y]))
-        c = cy * nx + cx
-        idx[i, 0] = c
-        ti.atomic_add(grid[c, 1], 1)
+    bin_aircraft(prm, ac, acf, idx, grid, i, nx)
 
 
 @ti.kernel
