@@ -411,6 +411,42 @@ def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t
 
 
 @ti.func
+def _conflict_possible(prm: ti.template(), state: ti.template(), flags: ti.template(), i):
+    """False only where detect_row provably reports no conflict for row i (used by the reset's
+    approach flight, whose level vehicles have dvz = 0): the intruder has left, the vertical gap
+    is never closed, the range is beyond broadcast, or even closing head-on at the relative speed
+    the horizontal intrusion lies beyond the look-ahead. The margin (a thousandth of the distances
+    plus a metre) covers the float32 rounding of cpa_detect, so a skipped detection is one that
+    could not have fired; where this returns True the exact detection runs."""
+    possible = flags[i, F.intr_arrived] == 0 and ti.abs(state[i, S.intr_alt] - state[i, S.own_alt]) < prm[P.nmac_height]
+    if possible:
+        po, _ = _own(state, i)
+        pi, _ = _intr(state, i)
+        vo, vi = _velocities(state, flags, i)
+        r = pi - po
+        v = vi - vo
+        bb = prm[P.broadcast_range]
+        rr = r.dot(r)
+        dist = ti.sqrt(rr)
+        radius = prm[P.nmac_radius]
+        gap = dist - radius - prm[P.lookahead] * ti.sqrt(v.dot(v))
+        possible = rr <= bb * bb * 1.00001 and gap <= 2e-3 * (dist + radius) + 1.0
+    return possible
+
+
+@ti.func
+def _conflict_now(prm: ti.template(), state: ti.template(), flags: ti.template(), i):
+    """detect_row's conflict verdict for row i, without writing the detection columns."""
+    po, _ = _own(state, i)
+    pi, _ = _intr(state, i)
+    vo, vi = _velocities(state, flags, i)
+    _t_cpa, _d_cpa, _t_in, _t_out, conflict = cpa_detect(
+        pi - po, vi - vo, state[i, S.intr_alt] - state[i, S.own_alt], 0.0, prm[P.nmac_radius],
+        prm[P.nmac_height], prm[P.lookahead], prm[P.broadcast_range])
+    return conflict and flags[i, F.intr_arrived] == 0
+
+
+@ti.func
 def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_row(prm, state, flags, i)
     write_obs(prm, state, obs, i, t_cpa, vo, vi)
@@ -418,67 +454,87 @@ def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.templat
 
 
 # ------------------------------------------------------------------- kernels --------
+@ti.func
+def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(),
+              src: ti.template(), i):
+    """Load src row i into row i and fly it to the first detection of the conflict."""
+    for k in ti.static(range(S.cp_y + 1)):
+        state[i, k] = src[i, k]
+    for k in range(S.cp_y + 1, N_STATE):
+        state[i, k] = 0.0
+    for k in range(N_FLAGS):
+        if k != F.decisions_total:
+            flags[i, k] = 0
+    po = vec2(src[i, S.own_x0], src[i, S.own_y0])
+    pi = vec2(src[i, S.intr_x0], src[i, S.intr_y0])
+    route = vec2(src[i, S.own_xd], src[i, S.own_yd]) - po
+    u = route / route.norm()
+    ui = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
+    ui = ui / ui.norm()
+    w = vec2(src[i, S.wind_x], src[i, S.wind_y])
+    va_o = src[i, S.own_airspeed]
+    ho = wind_heading(u, w, va_o)
+    hi = wind_heading(ui, w, src[i, S.intr_airspeed])
+    state[i, S.route_ux] = u[0]
+    state[i, S.route_uy] = u[1]
+    state[i, S.mirror] = 1.0
+    if ui.dot(vec2(u[1], -u[0])) > 0.0:   # intruder moving to the right: it comes from the left
+        state[i, S.mirror] = -1.0
+    p_straight = power_w(prm, va_o, 0.0, 0.0)
+    state[i, S.own_power_w] = p_straight
+    state[i, S.route_energy_j] = p_straight * route.norm() / (va_o * ho + w).dot(u)
+    state[i, S.own_x] = po[0]
+    state[i, S.own_y] = po[1]
+    state[i, S.own_hx] = ho[0]
+    state[i, S.own_hy] = ho[1]
+    state[i, S.intr_x] = pi[0]
+    state[i, S.intr_y] = pi[1]
+    state[i, S.intr_hx] = hi[0]
+    state[i, S.intr_hy] = hi[1]
+    state[i, S.dist_to_dest_m] = route.norm()
+    route_i = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
+    state[i, S.intr_arrival_time_s] = route_i.norm() / (src[i, S.intr_airspeed] * hi + w).dot(ui)
+    state[i, S.min_sep_connected_m] = INF
+    state[i, S.min_sep_after_m] = INF
+    state[i, S.arrival_time_s] = -1.0
+    state[i, S.end_time_s] = -1.0
+    state[i, S.connect_time_s] = -1.0
+    flags[i, F.phase] = Phase.APPROACH
+    flags[i, F.last_action] = -1
+    # fly the route until the first detection; only the last one's columns and observation
+    # are kept, so they are written once, after the loop, from the same state
+    while True:
+        if _conflict_possible(prm, state, flags, i):
+            if _conflict_now(prm, state, flags, i):
+                break
+        if flags[i, F.own_arrived] != 0 or state[i, S.time_s] >= prm[P.sim_time_limit]:
+            break
+        advance(prm, state, flags, i, True, vec2(0.0, 0.0), False)
+    conflict, _vi = finish_detection(prm, state, flags, obs, i)
+    if conflict:
+        flags[i, F.phase] = Phase.CONNECTED
+        state[i, S.connect_time_s] = state[i, S.time_s]
+        state[i, S.connect_tc_s] = state[i, S.time_to_conflict_s]
+        state[i, S.min_sep_connected_m] = state[i, S.range_m]
+    else:
+        flags[i, F.phase] = Phase.NO_CONFLICT
+
+
 @ti.kernel
 def reset_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                  mask: ti.types.ndarray(dtype=ti.u1, ndim=1), src: f32_2d):
     """Load src rows into the masked rows and fly them to the first detection of the conflict."""
     for i in range(state.shape[0]):
         if mask[i]:
-            for k in ti.static(range(S.cp_y + 1)):
-                state[i, k] = src[i, k]
-            for k in range(S.cp_y + 1, N_STATE):
-                state[i, k] = 0.0
-            for k in range(N_FLAGS):
-                if k != F.decisions_total:
-                    flags[i, k] = 0
-            po = vec2(src[i, S.own_x0], src[i, S.own_y0])
-            pi = vec2(src[i, S.intr_x0], src[i, S.intr_y0])
-            route = vec2(src[i, S.own_xd], src[i, S.own_yd]) - po
-            u = route / route.norm()
-            ui = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
-            ui = ui / ui.norm()
-            w = vec2(src[i, S.wind_x], src[i, S.wind_y])
-            va_o = src[i, S.own_airspeed]
-            ho = wind_heading(u, w, va_o)
-            hi = wind_heading(ui, w, src[i, S.intr_airspeed])
-            state[i, S.route_ux] = u[0]
-            state[i, S.route_uy] = u[1]
-            state[i, S.mirror] = 1.0
-            if ui.dot(vec2(u[1], -u[0])) > 0.0:   # intruder moving to the right: it comes from the left
-                state[i, S.mirror] = -1.0
-            p_straight = power_w(prm, va_o, 0.0, 0.0)
-            state[i, S.own_power_w] = p_straight
-            state[i, S.route_energy_j] = p_straight * route.norm() / (va_o * ho + w).dot(u)
-            state[i, S.own_x] = po[0]
-            state[i, S.own_y] = po[1]
-            state[i, S.own_hx] = ho[0]
-            state[i, S.own_hy] = ho[1]
-            state[i, S.intr_x] = pi[0]
-            state[i, S.intr_y] = pi[1]
-            state[i, S.intr_hx] = hi[0]
-            state[i, S.intr_hy] = hi[1]
-            state[i, S.dist_to_dest_m] = route.norm()
-            route_i = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
-            state[i, S.intr_arrival_time_s] = route_i.norm() / (src[i, S.intr_airspeed] * hi + w).dot(ui)
-            state[i, S.min_sep_connected_m] = INF
-            state[i, S.min_sep_after_m] = INF
-            state[i, S.arrival_time_s] = -1.0
-            state[i, S.end_time_s] = -1.0
-            state[i, S.connect_time_s] = -1.0
-            flags[i, F.phase] = Phase.APPROACH
-            flags[i, F.last_action] = -1
-            while True:
-                conflict, _vi = finish_detection(prm, state, flags, obs, i)
-                if conflict:
-                    flags[i, F.phase] = Phase.CONNECTED
-                    state[i, S.connect_time_s] = state[i, S.time_s]
-                    state[i, S.connect_tc_s] = state[i, S.time_to_conflict_s]
-                    state[i, S.min_sep_connected_m] = state[i, S.range_m]
-                    break
-                if flags[i, F.own_arrived] != 0 or state[i, S.time_s] >= prm[P.sim_time_limit]:
-                    flags[i, F.phase] = Phase.NO_CONFLICT
-                    break
-                advance(prm, state, flags, i, True, vec2(0.0, 0.0), False)
+            reset_row(prm, state, flags, obs, src, i)
+
+
+@ti.kernel
+def reset_unconnected_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, src: f32_2d):
+    """reset_kernel with the mask 'phase is not CONNECTED', read inside the launch."""
+    for i in range(state.shape[0]):
+        if flags[i, F.phase] != Phase.CONNECTED:
+            reset_row(prm, state, flags, obs, src, i)
 
 
 @ti.kernel

@@ -139,6 +139,26 @@ class Simulator:
         runtime.launch(K.reset_kernel, self.params, self.state, self.flags, self.obs, mask, src, device=self.device)
         return self.obs
 
+    def auto_reset(self, scenarios, *, check: bool = True):
+        """``reset(scenarios, ~self.connected)`` with the mask read inside the kernel: every row
+        that is not connected (episode ended, fly-out, no conflict, or never loaded) loads its
+        row of scenarios and flies to its first detection; connected rows are left untouched.
+        The results are bit for bit those of the masked reset; the per-step mask tensor and its
+        torch operation are saved, which matters at large batch sizes.
+
+        Read what the ended rows' last step left (reward, flags, final observation) before
+        calling this: their reset overwrites it.
+        check: validate the rows being loaded (costs a host round-trip).
+        """
+        src = self.scenario_tensor(scenarios)
+        check_tensor("scenarios", src, dtype=torch.float32, shape=(self.batch_size, len(SCENARIO)),
+                     device=self.device)
+        if check:
+            validate_table(src[~self.connected].detach().cpu().double().numpy())
+        runtime.launch(K.reset_unconnected_kernel, self.params, self.state, self.flags, self.obs, src,
+                       device=self.device)
+        return self.obs
+
     def step(self, action: torch.Tensor, *, check: bool = True):
         """Advance every connected row by one decision step with heading-offset action indices.
 
