@@ -362,12 +362,18 @@ def direct_leg(state: ti.template(), i):
 def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi):
     """docs/spec.md §3 'resolved': flying direct now, the predicted minimum horizontal distance to the
     intruder until the ownship arrives (or the intruder leaves) is >= R_nmac (1 + margin)."""
+    vo, t_own = direct_leg(state, i)
+    return _clear_on_direct_leg(prm, state, flags, i, vi, vo, t_own)
+
+
+@ti.func
+def _clear_on_direct_leg(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi, vo, t_own):
+    """line_of_sight_clear given the ownship's direct leg (vo, t_own) = direct_leg(state, i)."""
     clear = True
     vertical = ti.abs(state[i, S.intr_alt] - state[i, S.own_alt]) < prm[P.nmac_height]
     if flags[i, F.intr_arrived] == 0 and vertical:
         po, _ = _own(state, i)
         pi, _ = _intr(state, i)
-        vo, t_own = direct_leg(state, i)
         horizon = ti.min(t_own, state[i, S.intr_arrival_time_s] - state[i, S.time_s])
         r = pi - po
         v = vi - vo
@@ -566,13 +572,14 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
             if min_r2 < INF:
                 state[i, S.min_sep_connected_m] = ti.min(state[i, S.min_sep_connected_m], ti.sqrt(min_r2))
             _conflict, vi = finish_detection(prm, state, flags, obs, i)
+            vg, t_direct = direct_leg(state, i)      # the direct leg from here, for resolution and reward
             terminated = 0
             resolved = 0
             tc_end = state[i, S.time_to_conflict_s]
             if nmac != 0:
                 terminated = 1
                 tc_end = 0.0
-            elif line_of_sight_clear(prm, state, flags, i, vi):
+            elif _clear_on_direct_leg(prm, state, flags, i, vi, vg, t_direct):
                 terminated = 1
                 resolved = 1
             truncated = 0
@@ -581,7 +588,6 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
                 truncated = 1
             e_unit = prm[P.energy_unit]
             reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
-            _vg, t_direct = direct_leg(state, i)
             if prm[P.w_energy_to_go] != 0.0:      # energy-to-go potential: the step terms telescope
                 reward += prm[P.w_energy_to_go] * state[i, S.own_power_w] * (t_direct - t_togo0) / e_unit
             extra = 0.0
