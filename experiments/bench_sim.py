@@ -1,8 +1,10 @@
 """Simulator throughput: connected decision steps per second, against the NumPy twin.
 
 Each timed step is what a training loop does: one full decision step (``decision_dt_s`` with
-the default substeps) of every row with random actions, then a masked reset of the rows whose
-episode ended (their approach flight to the next detection runs inside the timed loop too).
+the default substeps) of every row with random actions, then the auto-reset of the rows whose
+episode ended (``Simulator.auto_reset``; their approach flight to the next detection runs inside
+the timed loop too). The same steps are also timed with the step kernel alone, and with the
+reset given the mask as a tensor (``reset(src, ~sim.connected)``, one torch operation more).
 Only real decisions are counted: the sum of the ``decisions_total`` flag column, which the
 step kernel increments for connected rows only. The float64 NumPy twin
 (``fe3lite.reference``) does the same kind of work on a few rows as the in-run baseline.
@@ -59,17 +61,19 @@ def bench_kernels(batch, steps, repeats, stagger, seed, backend):
     actions = [torch.randint(0, sim.n_actions, (batch,), generator=g, device=sim.device) for _ in range(16)]
     staggered_start(sim, src, actions, stagger)
 
-    def run(n, with_reset=True):
+    def run(n, reset="auto"):
         for k in range(n):
             sim.step(actions[k % len(actions)], check=False)
-            if with_reset:
+            if reset == "auto":
+                sim.auto_reset(src, check=False)
+            elif reset == "mask":
                 sim.reset(src, sim.flags[:, F.phase] != Phase.CONNECTED, check=False)
 
-    def timed(with_reset):
+    def timed(reset):
         d0 = decisions(sim.flags)
         sync(backend)
         t0, c0 = time.perf_counter(), time.process_time()
-        run(steps, with_reset)
+        run(steps, reset)
         sync(backend)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = decisions(sim.flags) - d0
@@ -77,18 +81,21 @@ def bench_kernels(batch, steps, repeats, stagger, seed, backend):
 
     run(3)                                   # compile and warm the caches
     sync(backend)
-    rates, seconds, cpu_ns, step_rates = [], [], [], []
+    rates, seconds, cpu_ns, step_rates, mask_rates = [], [], [], [], []
     for _ in range(repeats):
-        # the step kernel alone, from a copy of the same state, then the same
-        # steps with the masked auto-reset of ended rows that a training loop also runs
+        # from copies of the same state: the step kernel alone, the steps with the reset given a
+        # mask tensor, then the steps with the auto-reset of ended rows that a training loop runs
         snap = sim.snapshot()
-        step_rates.append(timed(False)[0])
+        step_rates.append(timed(None)[0])
         sim.load_snapshot(snap)
-        rate, dt, cpu, n = timed(True)
+        mask_rates.append(timed("mask")[0])
+        sim.load_snapshot(snap)
+        rate, dt, cpu, n = timed("auto")
         rates.append(rate)
         seconds.append(dt / steps)
         cpu_ns.append(1e9 * cpu / n)
     return {"batch": batch, "step_only_decisions_per_s_median": statistics.median(step_rates),
+            "mask_reset_decisions_per_s_median": statistics.median(mask_rates),
             "decisions_per_s_median": statistics.median(rates),
             "decisions_per_s": [round(r) for r in rates], "ms_per_step_median": 1e3 * statistics.median(seconds),
             "cpu_ns_per_decision_median": statistics.median(cpu_ns),
@@ -138,13 +145,16 @@ def main():
 
     print(f"fe3lite simulator, {rt.backend} backend ({rt.cpu_threads} CPU threads), decision step "
           f"{cfg.decision_dt_s:g} s = {cfg.n_substeps} substeps, random actions; 'step kernel only' times the "
-          "steps alone, the other columns steps + masked auto-reset of ended rows")
-    print(f"| {'B':>7} | {'step kernel only':>16} | {'decisions/s, median':>19} | {'min .. max':>19} | {'ms/step':>8} | "
-          f"{'CPU ns/decision':>15} | {'x twin (wall)':>13} | {'x twin (CPU)':>12} |")
-    print(f"|{'-' * 9}|{'-' * 18}|{'-' * 21}|{'-' * 21}|{'-' * 10}|{'-' * 17}|{'-' * 15}|{'-' * 14}|")
+          "steps alone, 'reset(mask)' the steps + reset of ended rows given a mask tensor, the other columns "
+          "steps + auto_reset of ended rows")
+    print(f"| {'B':>7} | {'step kernel only':>16} | {'reset(mask)':>11} | {'decisions/s, median':>19} | "
+          f"{'min .. max':>19} | {'ms/step':>8} | {'CPU ns/decision':>15} | {'x twin (wall)':>13} | "
+          f"{'x twin (CPU)':>12} |")
+    print(f"|{'-' * 9}|{'-' * 18}|{'-' * 13}|{'-' * 21}|{'-' * 21}|{'-' * 10}|{'-' * 17}|{'-' * 15}|{'-' * 14}|")
     for r in results:
         lo, hi = min(r["decisions_per_s"]), max(r["decisions_per_s"])
         print(f"| {r['batch']:>7} | {r['step_only_decisions_per_s_median'] / 1e6:>14.2f} M | "
+              f"{r['mask_reset_decisions_per_s_median'] / 1e6:>9.2f} M | "
               f"{r['decisions_per_s_median'] / 1e6:>17.2f} M | "
               f"{lo / 1e6:>7.2f} .. {hi / 1e6:>6.2f} M | {r['ms_per_step_median']:>8.3f} | "
               f"{r['cpu_ns_per_decision_median']:>15.0f} | {r['ratio_vs_twin']:>13.0f} | "
