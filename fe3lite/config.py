@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from . import units
-from .layout import OBS
+from .layout import INTRUDER_SCENARIO, MAX_INTRUDERS, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO
 
 
 class ConfigError(ValueError):
@@ -160,9 +160,19 @@ class SimConfig:
     # observation scaling: {column: [low, high]} replaces layout.OBS bounds (docs/simulator.md), e.g.
     # {"rel_x": [-6000, 6000], "rel_y": [-6000, 6000]} to cover the 6000 m broadcast range
     obs_bounds: tuple = ()
+    # multi-intruder encounters (docs/spec.md §7): intruders per scenario, and how many of the
+    # nearest other intruders the observation carries besides the most urgent one
+    n_intruders: int = 1
+    obs_intruders: int = 0
 
     def __post_init__(self):
         object.__setattr__(self, "obs_bounds", _obs_bounds(self.obs_bounds))
+        v = self.n_intruders
+        _check(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_INTRUDERS, "SimConfig.n_intruders",
+               v, f"an int in 1..{MAX_INTRUDERS}")
+        v = self.obs_intruders
+        _check(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < self.n_intruders,
+               "SimConfig.obs_intruders", v, f"an int in 0..n_intruders-1 ({self.n_intruders - 1})")
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")
@@ -200,6 +210,23 @@ class SimConfig:
     def offset_deg(self, action_index):
         """Heading offset (deg, positive = right/clockwise) of an action index."""
         return (action_index - self.center_action) * self.offset_step_deg
+
+    @property
+    def multi(self) -> bool:
+        """True when the scenarios carry more than one intruder or the observation more than one
+        (the multi-intruder kernels run; ``fe3lite.Simulator`` builds a ``MultiSimulator``)."""
+        return self.n_intruders > 1 or self.obs_intruders > 0
+
+    @property
+    def obs_dim(self) -> int:
+        """Observation width: the 10 Table-2 features of the most urgent intruder, plus
+        ``len(layout.OBS_NEIGHBOUR)`` per observed neighbour."""
+        return OBS_DIM + self.obs_intruders * len(OBS_NEIGHBOUR)
+
+    @property
+    def scenario_columns(self) -> int:
+        """Width of a scenario table row: the pairwise 16 columns (intruder 0) plus 6 per further intruder."""
+        return len(SCENARIO) + (self.n_intruders - 1) * len(INTRUDER_SCENARIO)
 
     def observation_bounds(self) -> list:
         """(low, high) of every observation column, layout.OBS order, with obs_bounds applied."""

@@ -228,6 +228,74 @@ def tables_markdown() -> str:
     ])
 
 
+# --- multi-intruder encounters (docs/spec.md §7) ---
+MAX_INTRUDERS = 64
+
+# a scenario with K intruders is a row of len(SCENARIO) + 6 (K - 1) columns: the pairwise
+# columns (whose intr_* describe intruder 0), then these six for each further intruder j
+INTRUDER_SCENARIO = Layout([
+    Column("x0", "m", "intruder start, east"),
+    Column("y0", "m", "intruder start, north"),
+    Column("xd", "m", "intruder destination, east"),
+    Column("yd", "m", "intruder destination, north"),
+    Column("airspeed", "m/s", "intruder commanded airspeed"),
+    Column("alt", "m", "intruder altitude (held)"),
+])
+
+# ``intruders``: float32 (B, K, len(INTRUDER)), every intruder of every scenario
+INTRUDER = Layout(list(INTRUDER_SCENARIO.columns) + [
+    Column("mirror", "-", "+1 this intruder comes from the right of the ownship's route, -1 from the left"),
+    Column("arrival_time_s", "s", "time at which the intruder reaches its destination and leaves"),
+    Column("x", "m", "position, east"),
+    Column("y", "m", "position, north"),
+    Column("hx", "-", "heading unit vector, east component"),
+    Column("hy", "-", "heading unit vector, north component"),
+    Column("x_lo", "m", "position, east, low-order part (Kahan)"),
+    Column("y_lo", "m", "position, north, low-order part"),
+    Column("arrived", "bool", "1: reached its destination and left the airspace (0/1 as float)"),
+    Column("range_m", "m", "horizontal distance to the ownship"),
+    Column("t_cpa_s", "s", "time to closest point of approach"),
+    Column("d_cpa_m", "m", "horizontal distance at closest point of approach"),
+    Column("t_in_s", "s", "predicted entry into the NMAC volume (inf: none)"),
+    Column("t_out_s", "s", "predicted exit from the NMAC volume (-inf: none)"),
+    Column("time_to_conflict_s", "s", "max(t_in, 0) while a conflict is predicted, else the look-ahead"),
+    Column("conflict", "bool", "1: a conflict with the ownship is predicted (0/1 as float)"),
+])
+
+# the observation block of each observed neighbour (the nearest intruders other than the most
+# urgent one), after the 10 Table-2 features; same frame, mirroring and bounds as those
+OBS_NEIGHBOUR = Layout([
+    ObsColumn("present", "bool", 0.0, 1.0, "1: a neighbour fills this block (-1 scaled: none left)"),
+    ObsColumn("time_to_conflict", "s", 0.0, 180.0, "its time to conflict (bound of OBS time_to_conflict)"),
+    ObsColumn("conflict_x", "m", -4200.0, 4200.0, "ownship predicted position at this pair's CPA, route frame x"),
+    ObsColumn("conflict_y", "m", -4200.0, 4200.0, "the same, route frame y"),
+    ObsColumn("rel_x", "m", -4200.0, 4200.0, "neighbour - ownship position, route frame x"),
+    ObsColumn("rel_y", "m", -4200.0, 4200.0, "neighbour - ownship position, route frame y"),
+    ObsColumn("rel_vx", "m/s", -40.0, 40.0, "neighbour - ownship ground velocity, route frame x"),
+    ObsColumn("rel_vy", "m/s", -40.0, 40.0, "neighbour - ownship ground velocity, route frame y"),
+])
+# OBS column whose (configurable) bound each neighbour column uses; "present" is fixed [0, 1]
+NEIGHBOUR_BOUND_OF = ("", "time_to_conflict", "conflict_x", "conflict_y", "rel_x", "rel_y", "rel_vx", "rel_vy")
+
+
+def scenario_layout(n_intruders: int) -> Layout:
+    """Columns of a scenario row with n_intruders intruders (further intruders named intr<j>_<col>)."""
+    extra = [Column(f"intr{j}_{c.name}", c.unit, f"intruder {j}: {c.doc.removeprefix('intruder ')}")
+             for j in range(1, n_intruders) for c in INTRUDER_SCENARIO.columns]
+    return Layout(list(SCENARIO.columns) + extra)
+
+
+def n_intruders_of(columns: int) -> int:
+    """Intruders in a scenario row of ``columns`` columns; ValueError if no K fits."""
+    k, rem = divmod(columns - len(SCENARIO), len(INTRUDER_SCENARIO))
+    if columns < len(SCENARIO) or rem or k + 1 > MAX_INTRUDERS:
+        raise ValueError(f"a scenario row has {columns} columns: expected {len(SCENARIO)} + 6 (K - 1) "
+                         f"for K = 1..{MAX_INTRUDERS} intruders")
+    return k + 1
+
+
 S = STATE.idx
 F = FLAGS.idx
 O = OBS.idx
+I = INTRUDER.idx       # noqa: E741  (intruder columns, as S for state)
+N = OBS_NEIGHBOUR.idx

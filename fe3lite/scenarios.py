@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import atomic, units
-from .layout import SCENARIO
+from .layout import MAX_INTRUDERS, SCENARIO, n_intruders_of, scenario_layout
 
 FORMAT = "fe3lite.scenarios"
 VERSION = 1
@@ -173,7 +173,118 @@ def generate_paper(count: int, seed: int = 0, params: PaperParams | None = None,
     return ScenarioSet(t, labels, "paper", params.to_dict(), seed, first_index)
 
 
-GENERATORS = {"paper": (generate_paper, PaperParams)}
+@dataclass(frozen=True)
+class MultiParams:
+    """Random K-intruder encounters converging on the ownship's route (docs/spec.md §7.1).
+
+    Intruder 0 and the ownship are the memorandum's pairwise encounter (``paper``: the fields
+    of ``PaperParams`` are its parameters and draws), so that ``n_intruders=1`` is exactly the
+    ``paper`` family. Each further intruder j crosses the ownship's original route at a point
+    ``crossing_distance_m`` from the ownship's start, reaching it ``time_offset_s`` after the
+    ownship would, at a relative heading drawn from ``relative_heading_deg`` on a side drawn
+    from ``intruder_side``, with ``intruder_speed_m_s`` and ``altitude_offset_m`` as intruder 0.
+    """
+
+    n_intruders: int = 4
+    crossing_distance_m: tuple = (2000.0, 6000.0)
+    time_offset_s: tuple = (-20.0, 20.0)
+    intruder_side: str = "both"
+    paper: dict = dataclasses.field(default_factory=lambda: {"side": "both"})
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass normalisation)
+        k = self.n_intruders
+        if not (isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= MAX_INTRUDERS):
+            raise ScenarioError(f"params.n_intruders={k!r} is invalid: must be an int in 1..{MAX_INTRUDERS}")
+        if self.intruder_side not in ("right", "left", "both"):
+            raise ScenarioError(f"params.intruder_side={self.intruder_side!r} is invalid: must be 'right', 'left' or "
+                                "'both'")
+        set_("time_offset_s", _range("time_offset_s", self.time_offset_s, -150.0, 150.0))
+        if not isinstance(self.paper, dict):
+            raise ScenarioError(f"params.paper={self.paper!r} is invalid: must be an object of PaperParams fields")
+        try:
+            pp = PaperParams.from_dict(self.paper)
+        except ScenarioError as e:
+            raise ScenarioError(f"params.paper: {e}") from None
+        route = pp.distance_to_conflict_m + pp.distance_past_conflict_m
+        set_("crossing_distance_m", _range("crossing_distance_m", self.crossing_distance_m, 0.0, route))
+        set_("paper", pp.to_dict())
+
+    @property
+    def pairwise(self) -> PaperParams:
+        return PaperParams.from_dict(self.paper)
+
+    def to_dict(self) -> dict:
+        return {"n_intruders": self.n_intruders, "crossing_distance_m": list(self.crossing_distance_m),
+                "time_offset_s": list(self.time_offset_s), "intruder_side": self.intruder_side,
+                "paper": dict(self.paper)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MultiParams":
+        if not isinstance(d, dict):
+            raise ScenarioError(f"params must be an object, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ScenarioError(f"params has unknown field(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def _intruder_seed(seed: int, j: int) -> int:
+    """The seed of further intruder j's draws: a hash of (seed, j), disjoint from the pairwise draws."""
+    with np.errstate(over="ignore"):
+        return int(_mix64(np.uint64(seed) ^ _mix64(np.uint64(j) * np.uint64(0xD1B54A32D192ED03))) >> np.uint64(1))
+
+
+def generate_multi(count: int, seed: int = 0, params: MultiParams | None = None, first_index: int = 0):
+    """Generate scenarios first_index .. first_index+count-1 of the 'multi' family."""
+    params = params or MultiParams()
+    pp = params.pairwise
+    base = generate_paper(count, seed, pp, first_index)
+    j_idx = np.arange(first_index, first_index + count, dtype=np.uint64)
+    c = SCENARIO.idx
+    t0 = base.table
+    wind = t0[:, [c.wind_x, c.wind_y]]
+    start = t0[:, [c.own_x0, c.own_y0]]
+    route = t0[:, [c.own_xd, c.own_yd]] - start
+    u_o = route / np.linalg.norm(route, axis=1, keepdims=True)
+    gs_o = _ground_speed(t0[:, c.own_airspeed], u_o, wind)
+    cols = [t0]
+    for j in range(1, params.n_intruders):
+        sj = _intruder_seed(seed, j)
+
+        def draw(k, lohi):
+            lo, hi = lohi
+            return lo + (hi - lo) * uniform(sj, j_idx, k)
+
+        dpsi = draw(0, pp.relative_heading_deg)
+        side_u = uniform(sj, j_idx, 1)
+        side = {"right": np.ones(count), "left": -np.ones(count),
+                "both": np.where(side_u < 0.5, 1.0, -1.0)}[params.intruder_side]
+        along = draw(2, params.crossing_distance_m)
+        offset = draw(3, params.time_offset_s)
+        va_i = draw(4, pp.intruder_speed_m_s)
+        dalt = draw(5, pp.altitude_offset_m)
+        # the intruder's course: relative heading dpsi from the route, from the right (side +1) or left
+        n_o = np.stack([u_o[:, 1], -u_o[:, 0]], axis=-1)          # right of the route
+        course = np.radians(dpsi)[:, None]
+        u_i = -np.sin(course) * side[:, None] * n_o + np.cos(course) * u_o
+        cross = start + along[:, None] * u_o
+        t_own = along / gs_o
+        d_intr = _ground_speed(va_i, u_i, wind) * (t_own + offset)
+        if np.any(d_intr <= 0):
+            bad = int(np.argmax(d_intr <= 0))
+            raise ScenarioError(f"params.time_offset_s={list(params.time_offset_s)} puts intruder {j}'s start behind "
+                                f"its crossing point (scenario {first_index + bad})")
+        x0 = cross - u_i * d_intr[:, None]
+        xd = cross + u_i * pp.distance_past_conflict_m
+        cols.append(np.stack([x0[:, 0], x0[:, 1], xd[:, 0], xd[:, 1], va_i,
+                              t0[:, c.own_alt] + dalt], axis=1))
+    table = np.concatenate(cols, axis=1) + 0.0
+    return ScenarioSet(table, base.labels, "multi", params.to_dict(), seed, first_index)
+
+
+GENERATORS = {"paper": (generate_paper, PaperParams), "multi": (generate_multi, MultiParams)}
 
 
 def generate(generator: str, count: int, seed: int = 0, params: dict | None = None, first_index: int = 0):
@@ -194,38 +305,52 @@ def _check_count_seed(count, seed, first_index):
 
 
 # ------------------------------------------------------------------ validation ------
-def validate_table(table: np.ndarray, where: str = "scenarios"):
-    """Refuse a scenario table (N, 16) that is not finite or physically out of range."""
-    if not isinstance(table, np.ndarray) or table.ndim != 2 or table.shape[1] != len(SCENARIO):
-        raise ScenarioError(f"{where}: expected an array of shape (N, {len(SCENARIO)}), got "
-                            f"{getattr(table, 'shape', type(table).__name__)}")
+def validate_table(table: np.ndarray, where: str = "scenarios", n_intruders: int | None = None):
+    """Refuse a scenario table that is not finite or physically out of range: (N, 16) for
+    pairwise scenarios, (N, 16 + 6 (K - 1)) with K intruders (``layout.scenario_layout``).
+    n_intruders: the K the table must have (None: any K its width gives)."""
+    shape = getattr(table, "shape", type(table).__name__)
+    if not isinstance(table, np.ndarray) or table.ndim != 2:
+        raise ScenarioError(f"{where}: expected an array of shape (N, {len(SCENARIO)} + 6 (K - 1)), got {shape}")
+    try:
+        k = n_intruders_of(table.shape[1])
+    except ValueError as e:
+        raise ScenarioError(f"{where}: {e}") from None
+    if n_intruders is not None and k != n_intruders:
+        want = len(SCENARIO) + 6 * (n_intruders - 1)
+        raise ScenarioError(f"{where}: rows have {table.shape[1]} columns ({k} intruder(s)), expected {want} "
+                            f"for n_intruders={n_intruders}")
+    names = scenario_layout(k).names
     c = SCENARIO.idx
     bad = ~np.isfinite(table)
     if bad.any():
-        r, k = np.argwhere(bad)[0]
-        raise ScenarioError(f"{where}.{SCENARIO.names[k]}[{r}] = {table[r, k]}: must be finite")
+        r, col = np.argwhere(bad)[0]
+        raise ScenarioError(f"{where}.{names[col]}[{r}] = {table[r, col]}: must be finite")
 
     def refuse(mask, col, allowed):
         if mask.any():
             r = int(np.argmax(mask))
-            raise ScenarioError(f"{where}.{col}[{r}] = {float(table[r, SCENARIO.index(col)])!r} is out of range: "
+            raise ScenarioError(f"{where}.{col}[{r}] = {float(table[r, names.index(col)])!r} is out of range: "
                                 f"{allowed}")
 
-    for col in ("own_x0", "own_y0", "own_xd", "own_yd", "intr_x0", "intr_y0", "intr_xd", "intr_yd", "cp_x", "cp_y"):
-        refuse(np.abs(table[:, SCENARIO.index(col)]) > 1e5, col, "|value| <= 100,000 m")
-    for col in ("own_airspeed", "intr_airspeed"):
-        v = table[:, SCENARIO.index(col)]
-        refuse((v < 1.0) | (v > 60.0), col, "1 <= airspeed <= 60 m/s")
-    for col in ("own_alt", "intr_alt"):
-        v = table[:, SCENARIO.index(col)]
-        refuse((v < -500.0) | (v > 10000.0), col, "-500 <= altitude <= 10,000 m")
-    for v in ("own", "intr"):
-        d = np.hypot(table[:, SCENARIO.index(f"{v}_xd")] - table[:, SCENARIO.index(f"{v}_x0")],
-                     table[:, SCENARIO.index(f"{v}_yd")] - table[:, SCENARIO.index(f"{v}_y0")])
+    vehicles = ["own", "intr"] + [f"intr{j}" for j in range(1, k)]
+    for v in vehicles:
+        for col in ("x0", "y0", "xd", "yd"):
+            refuse(np.abs(table[:, names.index(f"{v}_{col}")]) > 1e5, f"{v}_{col}", "|value| <= 100,000 m")
+    for col in ("cp_x", "cp_y"):
+        refuse(np.abs(table[:, names.index(col)]) > 1e5, col, "|value| <= 100,000 m")
+    for v in vehicles:
+        a = table[:, names.index(f"{v}_airspeed")]
+        refuse((a < 1.0) | (a > 60.0), f"{v}_airspeed", "1 <= airspeed <= 60 m/s")
+        a = table[:, names.index(f"{v}_alt")]
+        refuse((a < -500.0) | (a > 10000.0), f"{v}_alt", "-500 <= altitude <= 10,000 m")
+        d = np.hypot(table[:, names.index(f"{v}_xd")] - table[:, names.index(f"{v}_x0")],
+                     table[:, names.index(f"{v}_yd")] - table[:, names.index(f"{v}_y0")])
         refuse(d < 1.0, f"{v}_xd", "destination must be at least 1 m from the start")
     wind = np.hypot(table[:, c.wind_x], table[:, c.wind_y])
-    slow = np.minimum(table[:, c.own_airspeed], table[:, c.intr_airspeed])
+    slow = np.min(np.stack([table[:, names.index(f"{v}_airspeed")] for v in vehicles]), axis=0)
     refuse(wind >= 0.9 * slow, "wind_x", "wind speed must stay below 0.9 x the lowest airspeed")
+    return k
 
 
 def _validate_labels(labels: dict, n: int, where: str):
@@ -244,11 +369,13 @@ def _validate_labels(labels: dict, n: int, where: str):
 
 # ------------------------------------------------------------------ the set ---------
 class ScenarioSet:
-    """A table of scenarios (float64, (N, 16), columns ``layout.SCENARIO``) with provenance."""
+    """A table of scenarios (float64, (N, 16 + 6 (K - 1)), columns ``layout.scenario_layout(K)``:
+    ``layout.SCENARIO`` for pairwise ones) with provenance."""
 
     def __init__(self, table, labels, generator, params, seed, first_index=0):
         self.table = np.ascontiguousarray(table, dtype=np.float64)
-        validate_table(self.table)
+        self.n_intruders = validate_table(self.table)
+        self.layout = scenario_layout(self.n_intruders)
         self.labels = {k: np.asarray(labels[k], dtype=np.float64) for k in LABELS if k in labels}
         _validate_labels(self.labels, len(self.table), "scenarios")
         self.generator, self.params, self.seed, self.first_index = generator, dict(params), int(seed), int(first_index)
@@ -260,7 +387,7 @@ class ScenarioSet:
         return f"ScenarioSet({len(self)} x {self.generator!r}, seed={self.seed}, first_index={self.first_index})"
 
     def column(self, name):
-        return self.table[:, SCENARIO.index(name)]
+        return self.table[:, self.layout.index(name)]
 
     def tensor(self, device="cpu"):
         """The table as a contiguous float32 torch tensor on device (what the simulator loads)."""
@@ -285,8 +412,8 @@ class ScenarioSet:
         return {
             "format": FORMAT, "version": VERSION, "generator": self.generator, "params": self.params,
             "seed": self.seed, "first_index": self.first_index, "count": len(self),
-            "columns": list(SCENARIO.names),
-            "scenarios": {n: self.table[:, i].tolist() for i, n in enumerate(SCENARIO.names)},
+            "columns": list(self.layout.names),
+            "scenarios": {n: self.table[:, i].tolist() for i, n in enumerate(self.layout.names)},
             "labels": {k: v.tolist() for k, v in self.labels.items()},
         }
 
@@ -352,15 +479,20 @@ class ScenarioSet:
             _check_count_seed(count, seed, first)
         except ScenarioError as e:
             raise ScenarioError(f"{where}: {e}") from None
-        if doc["columns"] != list(SCENARIO.names):
-            raise ScenarioError(f"{where}: columns={doc['columns']!r}, expected exactly {list(SCENARIO.names)}")
+        cols = doc["columns"]
+        try:
+            layout = scenario_layout(n_intruders_of(len(cols))) if isinstance(cols, list) else SCENARIO
+        except ValueError:
+            layout = SCENARIO
+        if cols != list(layout.names):
+            raise ScenarioError(f"{where}: columns={cols!r}, expected exactly {list(layout.names)}")
         data, labels = doc["scenarios"], doc["labels"]
         if not isinstance(data, dict) or not isinstance(labels, dict):
             raise ScenarioError(f"{where}: 'scenarios' and 'labels' must be objects of columns")
-        table = np.zeros((count, len(SCENARIO)))
-        for i, name in enumerate(SCENARIO.names):
+        table = np.zeros((count, len(layout)))
+        for i, name in enumerate(layout.names):
             table[:, i] = _column(data, name, count, f"{where}: scenarios")
-        unknown = sorted(set(data) - set(SCENARIO.names))
+        unknown = sorted(set(data) - set(layout.names))
         if unknown:
             raise ScenarioError(f"{where}: scenarios has unknown column(s) {unknown}")
         labs = {k: _column(labels, k, count, f"{where}: labels") for k in LABELS}

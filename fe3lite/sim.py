@@ -21,9 +21,10 @@ import numpy as np
 import torch
 
 from . import _kernels as K
+from . import _multi_kernels as MK
 from . import runtime
 from .config import SimConfig
-from .layout import FLAGS, OBS_DIM, SCENARIO, STATE, F, Phase, S, buffer_column
+from .layout import FLAGS, INTRUDER, STATE, F, Phase, S, buffer_column
 from .params import pack
 from .scenarios import ScenarioSet, validate_table
 
@@ -55,6 +56,12 @@ class Simulator:
     - ``obs``    float32 (B, 10)
     """
 
+    def __new__(cls, batch_size=None, config=None, **kwargs):
+        # a configuration with several intruders (or observed neighbours) gets the multi-intruder kernels
+        if cls is Simulator and isinstance(config, SimConfig) and config.multi:
+            cls = MultiSimulator
+        return super().__new__(cls)
+
     def __init__(self, batch_size: int, config: SimConfig | None = None, *, device=None):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
@@ -75,7 +82,7 @@ class Simulator:
         self.params = torch.tensor(pack(self.config), dtype=torch.float32, device=self.device)
         self.state = torch.zeros(batch_size, len(STATE), dtype=torch.float32, device=self.device)
         self.flags = torch.zeros(batch_size, len(FLAGS), dtype=torch.int32, device=self.device)
-        self.obs = torch.zeros(batch_size, OBS_DIM, dtype=torch.float32, device=self.device)
+        self.obs = torch.zeros(batch_size, self.config.obs_dim, dtype=torch.float32, device=self.device)
         self._all = torch.ones(batch_size, dtype=torch.bool, device=self.device)
         self.n_actions = self.config.n_actions
         self._full_flyout = math.ceil(self.config.sim_time_limit_s / self.config.decision_dt_s) + 1
@@ -113,12 +120,16 @@ class Simulator:
         check_tensor("mask", mask, dtype=torch.bool, shape=(self.batch_size,), device=self.device)
         return mask
 
+    @property
+    def n_intruders(self) -> int:
+        return self.config.n_intruders
+
     def scenario_tensor(self, scenarios) -> torch.Tensor:
-        """A (B, 16) float32 tensor on the simulator's device from a ScenarioSet, array or tensor."""
+        """A (B, 16 + 6 (K - 1)) float32 tensor on the simulator's device from a ScenarioSet, array or tensor."""
         if isinstance(scenarios, ScenarioSet):
             scenarios = scenarios.tensor(self.device)
         elif isinstance(scenarios, np.ndarray):
-            validate_table(np.asarray(scenarios, dtype=np.float64))
+            validate_table(np.asarray(scenarios, dtype=np.float64), n_intruders=self.n_intruders)
             scenarios = torch.tensor(scenarios, dtype=torch.float32, device=self.device)
         return scenarios
 
@@ -127,17 +138,26 @@ class Simulator:
         first detection of its conflict, where the agent connects (phase CONNECTED). A scenario
         whose conflict is never detected ends in phase NO_CONFLICT and is not connected.
 
-        scenarios: ScenarioSet / array / float32 tensor of shape (B, 16); row i feeds sim row i.
+        scenarios: ScenarioSet / array / float32 tensor of shape (B, 16 + 6 (K - 1)), K =
+        ``config.n_intruders`` (16 columns for pairwise scenarios); row i feeds sim row i.
         check: validate the tensor (values finite and in range; costs a host round-trip).
         """
+        src = self._checked_source(scenarios, mask, check)
+        runtime.launch(K.reset_kernel, self.params, self.state, self.flags, self.obs, self._mask(mask), src,
+                       device=self.device)
+        return self.obs
+
+    def _checked_source(self, scenarios, mask, check):
         src = self.scenario_tensor(scenarios)
-        check_tensor("scenarios", src, dtype=torch.float32, shape=(self.batch_size, len(SCENARIO)),
+        if isinstance(src, torch.Tensor) and src.dim() == 2 and src.shape[1] != self.config.scenario_columns:
+            raise ValueError(f"scenarios: rows have {src.shape[1]} columns, expected {self.config.scenario_columns} "
+                             f"for SimConfig.n_intruders={self.n_intruders} (16 + 6 per further intruder)")
+        check_tensor("scenarios", src, dtype=torch.float32, shape=(self.batch_size, self.config.scenario_columns),
                      device=self.device)
         mask = self._mask(mask)
         if check:
-            validate_table(src[mask].detach().cpu().double().numpy())
-        runtime.launch(K.reset_kernel, self.params, self.state, self.flags, self.obs, mask, src, device=self.device)
-        return self.obs
+            validate_table(src[mask].detach().cpu().double().numpy(), n_intruders=self.n_intruders)
+        return src
 
     def step(self, action: torch.Tensor, *, check: bool = True):
         """Advance every connected row by one decision step with heading-offset action indices.
@@ -146,6 +166,11 @@ class Simulator:
         check: verify the index range first (one host round-trip; training loops whose actions
         come from an argmax over n_actions may pass False).
         """
+        self._check_action(action, check)
+        runtime.launch(K.step_kernel, self.params, self.state, self.flags, self.obs, action, device=self.device)
+        return self.obs
+
+    def _check_action(self, action, check):
         check_tensor("action", action, dtype=torch.int64, shape=(self.batch_size,), device=self.device)
         if check:
             bad = (action < 0) | (action >= self.n_actions)
@@ -153,26 +178,82 @@ class Simulator:
                 i = int(bad.nonzero()[0, 0])
                 raise ValueError(f"action[{i}] = {int(action[i])} is out of range: must be an index in "
                                  f"0..{self.n_actions - 1} (heading offset index - {self.n_actions // 2} deg)")
-        runtime.launch(K.step_kernel, self.params, self.state, self.flags, self.obs, action, device=self.device)
-        return self.obs
 
     def flyout(self, mask=None, max_steps: int | None = None):
         """Fly ended rows (phase ENDED/FLYOUT) direct to the ownship's destination for up to
         max_steps decision steps (to arrival if None), tracking whole-flight energy and the
         separation after the episode (``min_sep_after_m``, ``los_after``, ``nmac_after``)."""
+        max_steps = self._flyout_steps(max_steps)
+        runtime.launch(K.flyout_kernel, self.params, self.state, self.flags, self.obs, self._mask(mask), max_steps,
+                       device=self.device)
+
+    def _flyout_steps(self, max_steps):
         if max_steps is None:
             max_steps = self._full_flyout
         if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
             raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int >= 1")
-        runtime.launch(K.flyout_kernel, self.params, self.state, self.flags, self.obs, self._mask(mask), max_steps,
-                       device=self.device)
+        return max_steps
 
     # ------------------------------------------------------------------ helpers ---
+    def buffers(self) -> dict:
+        """Every per-row buffer by name (leading dimension B): what a copy of rows must carry."""
+        return {"state": self.state, "flags": self.flags, "obs": self.obs}
+
     def snapshot(self) -> dict:
         """Host copies of the buffers (for logs and tests; never used inside the step loop)."""
-        return {"state": self.state.cpu().clone(), "flags": self.flags.cpu().clone(), "obs": self.obs.cpu().clone()}
+        return {k: v.cpu().clone() for k, v in self.buffers().items()}
 
     def load_snapshot(self, snap: dict):
-        self.state.copy_(snap["state"])
-        self.flags.copy_(snap["flags"])
-        self.obs.copy_(snap["obs"])
+        for k, v in self.buffers().items():
+            v.copy_(snap[k])
+
+    def copy_rows(self, src: "Simulator", rows: torch.Tensor, repeats: int = 1):
+        """Fill this simulator's rows with rows ``rows`` of ``src`` (each repeated ``repeats``
+        times, consecutively): len(rows) * repeats must be this batch size."""
+        for k, v in self.buffers().items():
+            v.copy_(src.buffers()[k][rows].repeat_interleave(repeats, 0))
+
+
+class MultiSimulator(Simulator):
+    """B scenarios of one ownship and K = ``config.n_intruders`` intruders each (docs/spec.md §7).
+
+    ``fe3lite.Simulator(B, config)`` builds one when ``config.n_intruders > 1`` or
+    ``config.obs_intruders > 0``; built directly it runs the multi-intruder kernels for any K
+    (with K = 1 every buffer is bit-identical to the pairwise ``Simulator``'s).
+
+    Buffers, besides ``state``, ``flags`` and ``obs`` (B, ``config.obs_dim``):
+
+    - ``intruders`` float32 (B, K, len(layout.INTRUDER)): every intruder's state and detection
+    - ``primary``   int32   (B,): the most urgent intruder, whose columns ``state`` carries in
+      its ``intr_*`` and detection columns (the pairwise view) and whose 10 features lead ``obs``
+    """
+
+    def __init__(self, batch_size: int, config: SimConfig | None = None, *, device=None):
+        super().__init__(batch_size, config, device=device)
+        k = self.config.n_intruders
+        self.intruders = torch.zeros(batch_size, k, len(INTRUDER), dtype=torch.float32, device=self.device)
+        self.primary = torch.zeros(batch_size, dtype=torch.int32, device=self.device)
+
+    def intruder_column(self, name: str) -> torch.Tensor:
+        """A (B, K) view of an intruder column (``layout.INTRUDER``), by name."""
+        return self.intruders[:, :, INTRUDER.index(name)]
+
+    def buffers(self) -> dict:
+        return {**super().buffers(), "intruders": self.intruders, "primary": self.primary}
+
+    def reset(self, scenarios, mask=None, *, check: bool = True):
+        src = self._checked_source(scenarios, mask, check)
+        runtime.launch(MK.reset_multi_kernel, self.params, self.state, self.flags, self.obs, self.intruders,
+                       self.primary, self._mask(mask), src, device=self.device)
+        return self.obs
+
+    def step(self, action: torch.Tensor, *, check: bool = True):
+        self._check_action(action, check)
+        runtime.launch(MK.step_multi_kernel, self.params, self.state, self.flags, self.obs, self.intruders,
+                       self.primary, action, device=self.device)
+        return self.obs
+
+    def flyout(self, mask=None, max_steps: int | None = None):
+        max_steps = self._flyout_steps(max_steps)
+        runtime.launch(MK.flyout_multi_kernel, self.params, self.state, self.flags, self.obs, self.intruders,
+                       self.primary, self._mask(mask), max_steps, device=self.device)
