@@ -312,14 +312,14 @@ def validate_table(table: np.ndarray, where: str = "scenarios", n_intruders: int
     shape = getattr(table, "shape", type(table).__name__)
     if not isinstance(table, np.ndarray) or table.ndim != 2:
         raise ScenarioError(f"{where}: expected an array of shape (N, {len(SCENARIO)} + 6 (K - 1)), got {shape}")
+    if n_intruders is not None and table.shape[1] != len(SCENARIO) + 6 * (n_intruders - 1):
+        want = len(SCENARIO) + 6 * (n_intruders - 1)
+        raise ScenarioError(f"{where}: expected an array of shape (N, {want}) for n_intruders={n_intruders} "
+                            f"(16 + 6 per further intruder), got {shape}")
     try:
         k = n_intruders_of(table.shape[1])
     except ValueError as e:
         raise ScenarioError(f"{where}: {e}") from None
-    if n_intruders is not None and k != n_intruders:
-        want = len(SCENARIO) + 6 * (n_intruders - 1)
-        raise ScenarioError(f"{where}: rows have {table.shape[1]} columns ({k} intruder(s)), expected {want} "
-                            f"for n_intruders={n_intruders}")
     names = scenario_layout(k).names
     c = SCENARIO.idx
     bad = ~np.isfinite(table)
