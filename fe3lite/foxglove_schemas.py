@@ -17,7 +17,7 @@ Two kinds:
 file, and the tests validate every message against them with ``jsonschema``.
 """
 
-from .layout import STATE
+from .layout import INTRUDER, STATE
 
 # ------------------------------------------------------------------ building blocks ---
 
@@ -285,7 +285,14 @@ TRACK_SEGMENT = _obj("fe3lite.TrackSegment", "Consecutive decision steps of one 
                      "fe3lite.TrackSample field, time order): ownship and intruder state, action, time to conflict, "
                      "energy (SI units, scenario frame: x east, y north, z up)", _segment_props)
 
-SCENARIO_INFO = _obj("fe3lite.ScenarioInfo", "Definition of one logged scenario, written when it is loaded", {
+_INTRUDER_INFO = _obj("fe3lite.IntruderInfo", "One intruder of a multi-intruder scenario", {
+    "start": _xyz("origin"), "dest": _xyz("destination"),
+    "airspeed": _num("commanded airspeed, m/s"),
+    "side": _int("+1 it comes from the right of the ownship's route, -1 from the left"),
+    "arrival_time_s": _num("time at which it reaches its destination and leaves, s"),
+})
+
+_scenario_info_props = {
     "timestamp": _time("Log time at which the scenario starts (its t = 0)"),
     "scenario": _int("scenario index in the logged set", 0),
     "batch": _int("simulator batch (chunk) the scenario ran in", 0),
@@ -300,7 +307,44 @@ SCENARIO_INFO = _obj("fe3lite.ScenarioInfo", "Definition of one logged scenario,
     "relative_heading_deg": _nullable("relative heading of the intruder's route, deg"),
     "nmac_radius_m": _num("NMAC horizontal radius, m"), "nmac_height_m": _num("NMAC vertical half-height, m"),
     "lookahead_s": _num("conflict look-ahead, s"),
-})
+    "n_intruders": _int("intruders K (written only when K > 1; absent means 1)", 2),
+    "intruders": _array(_INTRUDER_INFO, "every intruder, index order (written only when K > 1; intr_*, side and "
+                        "conflict_point then describe intruder 0)"),
+}
+SCENARIO_INFO = _obj("fe3lite.ScenarioInfo", "Definition of one logged scenario, written when it is loaded",
+                     _scenario_info_props,
+                     required=[k for k in _scenario_info_props if k not in ("n_intruders", "intruders")])
+
+# per-intruder columns of a multi-intruder sample: positions and detection from layout.INTRUDER (its names,
+# units and meanings), plus the heading; the altitude and route are per scenario (fe3lite.IntruderInfo)
+INTRUDER_SAMPLE_COLUMNS = ("x", "y", "heading_deg", "arrived", "range_m", "t_cpa_s", "d_cpa_m",
+                           "time_to_conflict_s", "conflict")
+INTRUDER_BOOL_COLUMNS = ("arrived", "conflict")
+_intruder_cols = {}
+for _name in INTRUDER_SAMPLE_COLUMNS:
+    if _name == "heading_deg":
+        _item, _doc = {"type": "number"}, "heading, deg clockwise from north"
+    elif _name in INTRUDER_BOOL_COLUMNS:
+        _c = INTRUDER.columns[INTRUDER.index(_name)]
+        _item, _doc = {"type": "boolean"}, _c.doc.replace(" (0/1 as float)", "").replace("1: ", "true: ")
+    else:
+        _c = INTRUDER.columns[INTRUDER.index(_name)]
+        _item, _doc = {"type": ["number", "null"]}, f"{_c.doc} [{_c.unit}] (null when not finite)"
+    _intruder_cols[_name] = _column(_item, _doc)
+_INTRUDER_TRACK = _obj("fe3lite.IntruderTrack", "One intruder's samples of the segment as columns", _intruder_cols)
+INTRUDER_SEGMENT = _obj("fe3lite.IntruderSegment", "Every intruder of a multi-intruder scenario over the samples of "
+                        "the fe3lite.TrackSegment with the same scenario and segment number (same times, same "
+                        "order); the TrackSegment's intr_* columns are the primary intruder's (the pairwise view)", {
+                            "timestamp": _time("Log time of the segment's first sample"),
+                            "scenario": _int("scenario index in the logged set", 0),
+                            "segment": _int("segment number: the TrackSegment these samples belong to", 0),
+                            "samples": _int("number of samples n; every column has n entries", 0),
+                            "primary": _column({"type": "integer", "minimum": 0},
+                                               "the most urgent intruder at each sample (predicted conflicts "
+                                               "first, soonest first, then the nearest): the one the pairwise "
+                                               "intr_* columns show"),
+                            "intruders": _array(_INTRUDER_TRACK, "one entry per intruder, index order"),
+                        })
 
 EVENT = _obj("fe3lite.Event", "Something that happened in one scenario", {
     "timestamp": _time("Log time of the event"),
@@ -329,4 +373,4 @@ OUTCOME = _obj("fe3lite.Outcome", "Result of one scenario, written when its epis
                _outcome_props)
 
 SCHEMAS = {s["title"]: s for s in (SCENE_UPDATE, LOCATION_FIX, FRAME_TRANSFORMS, TRACK_SEGMENT, SCENARIO_INFO, EVENT,
-                                   OUTCOME)}
+                                   OUTCOME, INTRUDER_SEGMENT)}

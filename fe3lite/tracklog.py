@@ -15,6 +15,7 @@ What a file holds (schemas in ``foxglove_schemas``; all JSON-encoded)
 | ``/run/scenarios`` | fe3lite.ScenarioInfo | each scenario, when loaded |
 | ``/run/outcomes`` | fe3lite.Outcome | each scenario, when its batch is over |
 | ``/scenarios/NNNN/track`` | fe3lite.TrackSegment | the samples (one per decision step) since the last segment, as columns |
+| ``/scenarios/NNNN/intruders`` | fe3lite.IntruderSegment | K > 1 only: every intruder over the same samples, and the primary |
 | ``/scenarios/NNNN/events`` | fe3lite.Event | connected, resolved, nmac, truncated, ... |
 | ``/scenarios/NNNN/scene`` | foxglove.SceneUpdate | routes, origins/destinations, the vehicles (locked to their frames), track stretches, event markers, the closest approach |
 | ``/scenarios/NNNN/tf`` | foxglove.FrameTransforms | frames ``sNNNN/ownship`` and ``sNNNN/intruder`` at the samples a linear interpolation needs (turns, ends of straight legs) |
@@ -22,6 +23,13 @@ What a file holds (schemas in ``foxglove_schemas``; all JSON-encoded)
 
 plus an MCAP metadata record ``fe3lite.run`` (format, simulator config, seed and scenario
 set, versions, geodetic origin, log epoch, the caller's metadata).
+
+Multi-intruder runs (a ``MultiSimulator`` with K > 1): the TrackSegment's ``intr_*`` and
+detection columns are the pairwise view (``sim.state``: the primary, most urgent, intruder at
+each sample); ``/scenarios/NNNN/intruders`` adds every intruder's position, heading, arrival
+and detection, and which one is the primary, over the same samples; ScenarioInfo adds
+``n_intruders`` and every intruder's route. A pairwise run writes exactly the messages of
+format version 2 (version 3 only adds those channels and fields).
 
 Time: log time = ``log_epoch_unix_s`` (when the logger was created, so Foxglove shows the
 run's date) + the batch's time base + scenario time. The scenarios of one simulator batch run
@@ -52,10 +60,10 @@ import numpy as np
 
 from . import foxglove_schemas as fs
 from . import runtime, units
-from .layout import F, Phase, S
+from .layout import F, I, Phase, S
 
 FORMAT = "fe3lite.tracklog"
-VERSION = 2
+VERSION = 3                                  # 3: + multi-intruder channel and fields; 2: columns
 DEFAULT_ORIGIN = (37.4152, -122.0647, 0.0)   # NASA Ames Research Center, Moffett Field (lat, lon deg, alt m)
 FRAME = "world"
 
@@ -187,6 +195,34 @@ _DECIMALS = {"time_s": 3, "own_x": 2, "own_y": 2, "own_alt": 2, "intr_x": 2, "in
              "extra_energy_j": 2, "own_heading_deg": 3, "intr_heading_deg": 3}
 _STATE_IDX = np.array([getattr(S, k) for k in fs.SAMPLE_STATE_COLUMNS])
 _C = {k: i for i, k in enumerate(SAMPLE_COLUMNS)}
+INTRUDER_COLUMNS = fs.INTRUDER_SAMPLE_COLUMNS
+_IC = {k: i for i, k in enumerate(INTRUDER_COLUMNS)}
+_INTR_DECIMALS = {"x": 2, "y": 2, "heading_deg": 3, "range_m": 2, "t_cpa_s": 3, "d_cpa_m": 2, "time_to_conflict_s": 3}
+
+def _intruder_samples(it):
+    """(L, K, len(layout.INTRUDER)) intruder buffer rows -> (L, K, C) INTRUDER_COLUMNS samples."""
+    out = np.empty(it.shape[:2] + (len(INTRUDER_COLUMNS),))
+    for name, j in _IC.items():
+        if name == "heading_deg":
+            out[..., j] = units.heading_deg(it[..., I.hx], it[..., I.hy])
+        else:
+            out[..., j] = it[..., getattr(I, name)]
+    return out
+
+
+def _intruder_json(block):
+    """(n, K, C) float64 intruder samples -> one dict of columns per intruder (booleans as such,
+    values that are not finite as null)."""
+    out = []
+    for k in range(block.shape[1]):
+        d = {}
+        for name, j in _IC.items():
+            col = block[:, k, j]
+            d[name] = (col != 0).tolist() if name in fs.INTRUDER_BOOL_COLUMNS else \
+                np.round(col, _INTR_DECIMALS[name]).tolist()
+        out.append(d)
+    return out
+
 _EVENT_FLAGS = (("resolved", F.resolved), ("nmac", F.nmac), ("truncated", F.truncated), ("los_after", F.los_after),
                 ("nmac_after", F.nmac_after), ("arrived", F.own_arrived))
 _EDGE_IDX = np.array([c for _, c in _EVENT_FLAGS])
@@ -202,21 +238,22 @@ def _json_columns(block):
     return [np.round(block[:, j], _DECIMALS[name]).tolist() for j, name in enumerate(SAMPLE_COLUMNS)]
 
 
-def _keep_for_playback(t, own, intr, own_h, intr_h, tol_m=0.5, tol_deg=0.1):
+def _keep_for_playback(t, positions, headings, tol_m=0.5, tol_deg=0.1):
     """Samples a player needs to reproduce the motion by linear interpolation: the first, the last,
     and every sample that is off the straight line through its neighbours (a turn, a stop) for
-    either vehicle. Straight, constant-speed legs shrink to their end points."""
+    any vehicle (positions: (n, 2) arrays, headings: (n,) arrays, one per vehicle). Straight,
+    constant-speed legs shrink to their end points."""
     n = len(t)
     keep = np.ones(n, dtype=bool)
     if n < 3:
         return keep
     w = ((t[1:-1] - t[:-2]) / np.maximum(t[2:] - t[:-2], 1e-9))[:, None]
     dev = np.zeros(n - 2)
-    for p in (own, intr):
+    for p in positions:
         pred = p[:-2] + (p[2:] - p[:-2]) * w
         dev = np.maximum(dev, np.hypot(*(p[1:-1] - pred).T))
     turn = np.zeros(n - 2)
-    for h in (own_h, intr_h):
+    for h in headings:
         turn = np.maximum(turn, np.abs((h[2:] - h[:-2] + 180.0) % 360.0 - 180.0))
     keep[1:-1] = (dev > tol_m) | (turn > tol_deg)
     return keep
@@ -231,17 +268,26 @@ class TrackRecorder:
     def __init__(self):
         self._blocks = {}       # scenario index -> [(cols (k, C) SAMPLE_COLUMNS, phase (k,), interpolated (k,))]
         self._ends = {}         # scenario index -> start / destination points
+        self._intr = {}         # scenario index -> [(samples (k, K, C) INTRUDER_COLUMNS, primary (k,))], K > 1
 
-    def start(self, sid, s):
+    def start(self, sid, s, intruders=None):
+        """s: the scenario's state row; intruders: its (K, len(layout.INTRUDER)) rows when K > 1
+        (intr_start / intr_dest then describe intruder 0, as in the scenario row)."""
+        i0 = (s[S.intr_x0], s[S.intr_y0], s[S.intr_xd], s[S.intr_yd]) if intruders is None else \
+            (intruders[0, I.x0], intruders[0, I.y0], intruders[0, I.xd], intruders[0, I.yd])
         self._ends[sid] = {"own_start": np.array([s[S.own_x0], s[S.own_y0]], dtype=np.float64),
                            "own_dest": np.array([s[S.own_xd], s[S.own_yd]], dtype=np.float64),
-                           "intr_start": np.array([s[S.intr_x0], s[S.intr_y0]], dtype=np.float64),
-                           "intr_dest": np.array([s[S.intr_xd], s[S.intr_yd]], dtype=np.float64)}
+                           "intr_start": np.array(i0[:2], dtype=np.float64),
+                           "intr_dest": np.array(i0[2:], dtype=np.float64)}
         self._blocks[sid] = []
+        if intruders is not None:
+            self._intr[sid] = []
 
-    def add(self, sid, block, phase, interpolated):
+    def add(self, sid, block, phase, interpolated, intruders=None, primary=None):
         self._blocks[sid].append((np.array(block, dtype=np.float64), np.array(phase, dtype=np.int64),
                                   np.array(interpolated, dtype=bool)))
+        if intruders is not None:
+            self._intr[sid].append((np.array(intruders, dtype=np.float64), np.array(primary, dtype=np.int64)))
 
     @property
     def scenarios(self):
@@ -256,6 +302,19 @@ class TrackRecorder:
         out = {k: cols[:, j] for j, k in enumerate(SAMPLE_COLUMNS)}
         out["phase"] = np.concatenate([x[1] for x in b]) if b else np.zeros(0, np.int64)
         out["interpolated"] = np.concatenate([x[2] for x in b]) if b else np.zeros(0, bool)
+        return out
+
+    def intruders(self, sid) -> dict:
+        """Every intruder of scenario ``sid`` (K > 1 runs): ``INTRUDER_COLUMNS`` as (n, K) arrays
+        and ``primary`` (n,), the samples of ``samples(sid)``; {} for a pairwise run."""
+        if sid not in self._blocks:
+            raise TrackLogError(f"scenario {sid} was not recorded; recorded: {self.scenarios}")
+        b = self._intr.get(sid)
+        if not b:
+            return {}
+        cols = np.concatenate([x[0] for x in b])
+        out = {k: cols[:, :, j] for j, k in enumerate(INTRUDER_COLUMNS)}
+        out["primary"] = np.concatenate([x[1] for x in b])
         return out
 
     def tracks(self, sid) -> dict:
@@ -384,6 +443,7 @@ class TrackLogger:
                                       "altitude_m": self.origin[2]}),
                 "sim_config": json.dumps(to_dict(sim.config)), "versions": json.dumps(meta_versions),
                 "backend": runtime.current().backend, "batch_size": str(sim.batch_size),
+                "n_intruders": str(sim.config.n_intruders),
                 "created_unix_s": f"{time.time():.3f}", "log_epoch_unix_s": f"{self.log_epoch_unix_s:.3f}",
                 "user": json.dumps(self.user_metadata)}
         ss = self.scenario_set
@@ -399,6 +459,8 @@ class TrackLogger:
         cfg = sim.config
         self._nmac_r, self._nmac_h, self._lookahead = cfg.nmac_radius_m, cfg.nmac_height_m, cfg.lookahead_s
         self._dt = cfg.decision_dt_s
+        # every intruder is logged when there are several (a MultiSimulator's intruders buffer)
+        self._k = cfg.n_intruders if getattr(sim, "intruders", None) is not None else 1
 
     # -------------------------------------------------------------- the hook ---
     def __call__(self, kind, sim, rows):
@@ -420,10 +482,14 @@ class TrackLogger:
             return                  # nothing of this batch is logged (max_scenarios): skip the host copy
         st = sim.state[:max(n, 1) if kind != "end" else rows].detach().cpu().numpy()
         fl = sim.flags[:max(n, 1) if kind != "end" else rows].detach().cpu().numpy()
+        it = pr = None
+        if self._k > 1 and kind != "end":
+            it = sim.intruders[:max(n, 1)].detach().cpu().numpy()
+            pr = sim.primary[:max(n, 1)].detach().cpu().numpy().astype(np.int64)
         if kind == "reset":
-            self._on_reset(st[:n], fl[:n], rows, n)
+            self._on_reset(st[:n], fl[:n], rows, n, None if it is None else it[:n], None if pr is None else pr[:n])
         elif kind in ("step", "flyout"):
-            self._on_advance(st, fl)
+            self._on_advance(st, fl, it, pr)
         else:
             self._on_end(st, fl)
             return
@@ -454,11 +520,11 @@ class TrackLogger:
         out[:, _C["intr_heading_deg"]] = units.heading_deg(st[:, S.intr_hx], st[:, S.intr_hy])
         return out
 
-    def _append(self, cols, phase, action, interpolated, valid):
-        self._pend.append((cols, phase, action, interpolated, valid))
+    def _append(self, cols, phase, action, interpolated, valid, intr=None, primary=None):
+        self._pend.append((cols, phase, action, interpolated, valid, intr, primary))
         self.samples_written += int(valid.sum())
 
-    def _on_reset(self, st, fl, rows, n):
+    def _on_reset(self, st, fl, rows, n, it=None, pr=None):
         if self._batch >= 0 and self._pend:
             self._write_segments(final=False)
         self._batch += 1
@@ -469,16 +535,17 @@ class TrackLogger:
         self._last_t = np.full(n, -np.inf)
         self._prev_flags = fl.copy()
         self._markers = [[] for _ in range(n)]
-        self._last_drawn = [None] * n                    # (own xyz, intr xyz, connected) of the last drawn point
+        self._last_drawn = [None] * n                    # ([xyz of each drawn vehicle], connected) last drawn
+        self._intr_alt = None if it is None else it[:, :, I.alt].astype(np.float64)
         self._closest = np.full(n, np.inf), np.zeros((n, 6))
         if n == 0:
             return
         for r in range(n):
-            self._scenario_info(r, st[r])
-        self._approach(st, fl)
+            self._scenario_info(r, st[r], None if it is None else it[r])
+        self._approach(st, fl, it, pr)
         cur = self._samples_from_state(st)
         self._append(cur, fl[:, F.phase].copy(), fl[:, F.last_action].astype(np.int64), np.zeros(n, bool),
-                     np.ones(n, bool))
+                     np.ones(n, bool), None if it is None else _intruder_samples(it), pr)
         self._last_t = st[:, S.time_s].astype(np.float64)
         for r in range(n):
             ph = fl[r, F.phase]
@@ -486,10 +553,17 @@ class TrackLogger:
             names += [name for name, col in _EVENT_FLAGS if fl[r, col]]
             self._events(r, st[r], names)
 
-    def _scenario_info(self, r, s):
+    def _scenario_info(self, r, s, it=None):
+        """ScenarioInfo of row r (state row s; with K > 1 intruders, it: its intruder rows, and the
+        intr_* fields describe intruder 0, as the scenario row's do, not the primary at the load)."""
         sid = int(self._ids[r])
         t0 = self._ns(0.0)
         labels = self._labels(sid)
+        if it is not None:
+            s = s.copy()
+            for name in ("x0", "y0", "xd", "yd", "airspeed", "alt"):
+                s[getattr(S, f"intr_{name}")] = it[0, getattr(I, name)]
+            s[S.mirror] = it[0, I.mirror]
         u = np.array([s[S.own_xd] - s[S.own_x0], s[S.own_yd] - s[S.own_y0]])
         ui = np.array([s[S.intr_xd] - s[S.intr_x0], s[S.intr_yd] - s[S.intr_y0]])
         rel = math.degrees(math.acos(float(np.clip(u @ ui / (np.linalg.norm(u) * np.linalg.norm(ui)), -1, 1))))
@@ -504,14 +578,20 @@ class TrackLogger:
                 "side": int(round(float(s[S.mirror]))),
                 "relative_heading_deg": labels["relative_heading_deg"] if labels else round(rel, 6),
                 "nmac_radius_m": self._nmac_r, "nmac_height_m": self._nmac_h, "lookahead_s": self._lookahead}
+        if it is not None:
+            info["n_intruders"] = len(it)
+            info["intruders"] = [{"start": [_num(q[I.x0]), _num(q[I.y0]), _num(q[I.alt])],
+                                  "dest": [_num(q[I.xd]), _num(q[I.yd]), _num(q[I.alt])],
+                                  "airspeed": _num(q[I.airspeed]), "side": int(round(float(q[I.mirror]))),
+                                  "arrival_time_s": _num(q[I.arrival_time_s])} for q in it]
         self._write("/run/scenarios", "fe3lite.ScenarioInfo", t0, info)
         if self.recorder is not None:
-            self.recorder.start(sid, s)
+            self.recorder.start(sid, s, it)
         if self.scene:
             self._write(f"/scenarios/{sid:04d}/scene", "foxglove.SceneUpdate", t0,
-                        {"deletions": [], "entities": self._static_entities(sid, _stamp(t0), s)})
+                        {"deletions": [], "entities": self._static_entities(sid, _stamp(t0), s, it)})
 
-    def _approach(self, st, fl):
+    def _approach(self, st, fl, it=None, pr=None):
         """The approach, flown inside reset: straight route legs at constant ground speed,
         sampled at the decision rate (all logged rows at once) and flagged interpolated."""
         t_now = st[:, S.time_s].astype(np.float64)
@@ -529,6 +609,12 @@ class TrackLogger:
         own_dest = st[:, [S.own_xd, S.own_yd]].astype(np.float64)
         n = len(st)
         head = self._samples_from_state(st)
+        if it is not None:      # every intruder flies its route leg straight, until it arrives
+            arr_k = it[:, :, I.arrived] != 0
+            t_k = np.where(arr_k, it[:, :, I.arrival_time_s], t_now[:, None])
+            p0_k = it[:, :, [I.x0, I.y0]].astype(np.float64)
+            p1_k = np.where(arr_k[..., None], it[:, :, [I.xd, I.yd]], it[:, :, [I.x, I.y]]).astype(np.float64)
+            cur_k = _intruder_samples(it)
         for k in range(m):
             t = k * self._dt
             a_o = np.where(t_own > 0, np.minimum(t / np.where(t_own > 0, t_own, 1.0), 1.0), 1.0)[:, None]
@@ -549,9 +635,21 @@ class TrackLogger:
             c[:, _C["agent_time_s"]] = 0.0
             c[:, _C["own_heading_deg"]] = head[:, _C["own_heading_deg"]]
             c[:, _C["intr_heading_deg"]] = head[:, _C["intr_heading_deg"]]
-            self._append(c, np.full(n, Phase.APPROACH), np.full(n, -1, np.int64), np.ones(n, bool), k < n_interp)
+            ik = None
+            if it is not None:
+                a_k = np.where(t_k > 0, np.minimum(t / np.where(t_k > 0, t_k, 1.0), 1.0), 1.0)[..., None]
+                pk = p0_k + (p1_k - p0_k) * a_k
+                ik = np.full(cur_k.shape, np.nan)
+                ik[..., _IC["x"]], ik[..., _IC["y"]] = pk[..., 0], pk[..., 1]
+                ik[..., _IC["heading_deg"]] = cur_k[..., _IC["heading_deg"]]
+                ik[..., _IC["arrived"]] = arr_k & (t >= t_k)
+                ik[..., _IC["range_m"]] = np.hypot(*np.moveaxis(pk - po[:, None], -1, 0))
+                ik[..., _IC["time_to_conflict_s"]] = self._lookahead
+                ik[..., _IC["conflict"]] = 0.0
+            self._append(c, np.full(n, Phase.APPROACH), np.full(n, -1, np.int64), np.ones(n, bool), k < n_interp,
+                         ik, pr)
 
-    def _on_advance(self, st, fl):
+    def _on_advance(self, st, fl, it=None, pr=None):
         n = self._L
         st, fl = st[:n], fl[:n]
         t = st[:, S.time_s].astype(np.float64)
@@ -559,7 +657,8 @@ class TrackLogger:
         if not moved.any():
             return
         self._append(self._samples_from_state(st), fl[:, F.phase].copy(), fl[:, F.last_action].astype(np.int64),
-                     np.zeros(n, bool), moved)
+                     np.zeros(n, bool), moved, None if it is None else _intruder_samples(it[:n]),
+                     None if pr is None else pr[:n])
         self._last_t = np.where(moved, t, self._last_t)
         edges = (fl[:, _EDGE_IDX] != 0) & (self._prev_flags[:, _EDGE_IDX] == 0) & moved[:, None]
         self._prev_flags = np.where(moved[:, None], fl, self._prev_flags)
@@ -593,18 +692,23 @@ class TrackLogger:
         action = np.stack([p[2] for p in pend])
         interp = np.stack([p[3] for p in pend])
         valid = np.stack([p[4] for p in pend])
+        multi = pend[0][5] is not None
+        if multi:
+            intr = np.stack([p[5] for p in pend])        # (E, L, K, C)
+            prim = np.stack([p[6] for p in pend])        # (E, L)
         for r in range(self._L):
             sel = valid[:, r]
             if not sel.any():
                 continue
             block = cols[sel, r]
+            iblock, pblock = (intr[sel, r], prim[sel, r]) if multi else (None, None)
             if self.recorder is not None:
-                self.recorder.add(int(self._ids[r]), block, phase[sel, r], interp[sel, r])
+                self.recorder.add(int(self._ids[r]), block, phase[sel, r], interp[sel, r], iblock, pblock)
             if self._writer is not None:
-                self._segment_messages(r, block, phase[sel, r], action[sel, r], interp[sel, r])
+                self._segment_messages(r, block, phase[sel, r], action[sel, r], interp[sel, r], iblock, pblock)
             self._segment[r] += 1
 
-    def _segment_messages(self, r, block, phase, action, interp):
+    def _segment_messages(self, r, block, phase, action, interp, iblock=None, pblock=None):
         sid = int(self._ids[r])
         t = block[:, _C["time_s"]]
         ns0 = self._ns(t[0])
@@ -612,37 +716,43 @@ class TrackLogger:
                "phase": _PHASE_NAMES[phase].tolist(), "interpolated": interp.tolist(), "action": action.tolist()}
         msg.update(zip(SAMPLE_COLUMNS, _json_columns(block)))
         self._write(f"/scenarios/{sid:04d}/track", "fe3lite.TrackSegment", ns0, msg)
-        rng = block[:, _C["range_m"]]
-        if np.isfinite(rng).any():
-            k = int(np.nanargmin(rng))
-            if rng[k] < self._closest[0][r]:
-                self._closest[0][r] = rng[k]
-                self._closest[1][r] = block[k, [_C["own_x"], _C["own_y"], _C["own_alt"], _C["intr_x"],
-                                                _C["intr_y"], _C["intr_alt"]]]
+        if iblock is not None:
+            self._write(f"/scenarios/{sid:04d}/intruders", "fe3lite.IntruderSegment", ns0,
+                        {"timestamp": _stamp(ns0), "scenario": sid, "segment": int(self._segment[r]),
+                         "samples": len(t), "primary": pblock.tolist(), "intruders": _intruder_json(iblock)})
+        self._note_closest(r, block, iblock)
         if not (self.scene or self.location):
             return
-        own = block[:, [_C["own_x"], _C["own_y"], _C["own_alt"]]]
-        intr = block[:, [_C["intr_x"], _C["intr_y"], _C["intr_alt"]]]
-        oh, ih = block[:, _C["own_heading_deg"]], block[:, _C["intr_heading_deg"]]
+        # the vehicles: ownship, the pairwise intruder (with K > 1 the primary, switching between
+        # intruders), and with K > 1 every intruder j as "intruder<j>"
+        vehicles = [("ownship", block[:, [_C["own_x"], _C["own_y"], _C["own_alt"]]], block[:, _C["own_heading_deg"]],
+                     OWN_RGBA),
+                    ("intruder", block[:, [_C["intr_x"], _C["intr_y"], _C["intr_alt"]]],
+                     block[:, _C["intr_heading_deg"]], INTR_RGBA)]
+        if iblock is not None:
+            for j in range(iblock.shape[1]):
+                pj = np.c_[iblock[:, j, _IC["x"]], iblock[:, j, _IC["y"]], np.full(len(t), self._intr_alt[r][j])]
+                vehicles.append((f"intruder{j}", pj, iblock[:, j, _IC["heading_deg"]], INTR_RGBA))
         connected = phase == Phase.CONNECTED
-        keep = _keep_for_playback(t, own[:, :2], intr[:, :2], oh, ih)
+        keep = _keep_for_playback(t, [v[1][:, :2] for v in vehicles], [v[2] for v in vehicles])
         keep[1:] |= connected[1:] != connected[:-1]      # where the track's colour changes
         keep = np.flatnonzero(keep)
         if self.scene:
-            self._scene_segment(r, sid, ns0, own[keep], intr[keep], connected[keep])
+            drawn = vehicles[:2] if iblock is None else [vehicles[0], *vehicles[2:]]
+            self._scene_segment(r, sid, ns0, [(who, p[keep]) for who, p, _, _ in drawn], connected[keep])
             for k in keep:
                 ns = self._ns(t[k])
                 st = _stamp(ns)
                 tfs = [{"timestamp": st, "parent_frame_id": FRAME, "child_frame_id": f"s{sid:04d}/{who}",
-                        "translation": _v(*p[k]), "rotation": _yaw_quat(h[k])}
-                       for who, p, h in (("ownship", own, oh), ("intruder", intr, ih))]
+                        "translation": _v(*p[k]), "rotation": _yaw_quat(h[k])} for who, p, h, _ in vehicles]
                 self._write(f"/scenarios/{sid:04d}/tf", "foxglove.FrameTransforms", ns, {"transforms": tfs})
         if self.location:
-            lat, lon, alt = enu_to_geodetic(np.r_[own[keep, 0], intr[keep, 0]], np.r_[own[keep, 1], intr[keep, 1]],
-                                            np.r_[own[keep, 2], intr[keep, 2]], self.origin)
             m = len(keep)
-            for who, off, h, rgba in (("ownship", 0, oh, OWN_RGBA), ("intruder", m, ih, INTR_RGBA)):
+            lat, lon, alt = enu_to_geodetic(*(np.concatenate([p[keep, c] for _, p, _, _ in vehicles]) for c in range(3)),
+                                            self.origin)
+            for v, (who, _p, h, rgba) in enumerate(vehicles):
                 topic = f"/scenarios/{sid:04d}/{who}/fix"
+                off = v * m
                 for j, k in enumerate(keep):
                     ns = self._ns(t[k])
                     self._write(topic, "foxglove.LocationFix", ns, {
@@ -651,48 +761,85 @@ class TrackLogger:
                         "position_covariance": [0.0] * 9, "position_covariance_type": 0,
                         "heading": round(math.radians(h[k]), 6), "color": _c(rgba)})
 
+    def _note_closest(self, r, block, iblock):
+        """Keep the closest approach so far (to any intruder still in the airspace when K > 1)."""
+        if iblock is None:
+            rng = block[:, _C["range_m"]]
+            if not np.isfinite(rng).any():
+                return
+            k = int(np.nanargmin(rng))
+            p_intr = block[k, [_C["intr_x"], _C["intr_y"], _C["intr_alt"]]]
+            d = rng[k]
+        else:
+            rng = np.where(iblock[..., _IC["arrived"]] != 0, np.nan, iblock[..., _IC["range_m"]])
+            if not np.isfinite(rng).any():
+                return
+            k, j = np.unravel_index(int(np.nanargmin(rng)), rng.shape)
+            d = rng[k, j]
+            p_intr = np.array([iblock[k, j, _IC["x"]], iblock[k, j, _IC["y"]], self._intr_alt[r][j]])
+        if d < self._closest[0][r]:
+            self._closest[0][r] = d
+            self._closest[1][r] = np.r_[block[k, [_C["own_x"], _C["own_y"], _C["own_alt"]]], p_intr]
+
     # -------------------------------------------------------------- Foxglove scene ---
-    def _static_entities(self, sid, st, s):
-        """Routes, origins, destinations, the conflict point, and the two vehicles locked to their
-        playback frames (``sNNNN/ownship``, ``sNNNN/intruder``, moved by ``/scenarios/NNNN/tf``)."""
+    def _static_entities(self, sid, st, s, it=None):
+        """Routes, origins, destinations, the conflict point, and the vehicles locked to their
+        playback frames (``sNNNN/ownship``, ``sNNNN/intruder``, moved by ``/scenarios/NNNN/tf``).
+        With K > 1 intruders (``it``: their rows) every intruder j has its route, ends and a
+        vehicle on frame ``sNNNN/intruder<j>``, and ``sNNNN/intruder`` is the primary's."""
         zo, zi = float(s[S.own_alt]), float(s[S.intr_alt])
+        legs = [(s[S.own_x0], s[S.own_y0], zo), (s[S.own_xd], s[S.own_yd], zo)]
+        ends = [("ownship", "ownship", (s[S.own_x0], s[S.own_y0]), (s[S.own_xd], s[S.own_yd]), zo, OWN_RGBA)]
+        if it is None:
+            ends.append(("intruder", "intruder", (s[S.intr_x0], s[S.intr_y0]), (s[S.intr_xd], s[S.intr_yd]), zi,
+                         INTR_RGBA))
+        else:
+            ends += [(f"intruder{j}", f"intruder {j}", (q[I.x0], q[I.y0]), (q[I.xd], q[I.yd]), float(q[I.alt]),
+                      INTR_RGBA) for j, q in enumerate(it)]
+        for _, _, o, d, z, _ in ends[1:]:
+            legs += [(*o, z), (*d, z)]
         ents = [
-            entity("routes", st, lines=[
-                line([(s[S.own_x0], s[S.own_y0], zo), (s[S.own_xd], s[S.own_yd], zo),
-                      (s[S.intr_x0], s[S.intr_y0], zi), (s[S.intr_xd], s[S.intr_yd], zi)], ROUTE_RGBA, 2.0,
-                     kind=2, scale_invariant=True)]),
+            entity("routes", st, lines=[line(legs, ROUTE_RGBA, 2.0, kind=2, scale_invariant=True)]),
             entity("conflict_point", st, spheres=[sphere(s[S.cp_x], s[S.cp_y], zo, 80.0, CONFLICT_RGBA)],
                    texts=[text(s[S.cp_x], s[S.cp_y], zo + 150.0, "conflict point", CONFLICT_RGBA)]),
         ]
-        for who, pre, z, rgba in (("ownship", "own", zo, OWN_RGBA), ("intruder", "intr", zi, INTR_RGBA)):
-            for end, key, label in (("origin", "0", "O"), ("destination", "d", "D")):
-                x, y = s[getattr(S, f"{pre}_x{key}")], s[getattr(S, f"{pre}_y{key}")]
+        for who, name, o, d, z, rgba in ends:
+            for end, (x, y), label in (("origin", o, "O"), ("destination", d, "D")):
                 ents.append(entity(f"{who}/{end}", st, cubes=[cube(x, y, z, 120.0, rgba)],
-                                   texts=[text(x, y, z + 150.0, f"{label} {who}", rgba)]))
+                                   texts=[text(x, y, z + 150.0, f"{label} {name}", rgba)]))
+        faded = (INTR_RGBA[0], INTR_RGBA[1], INTR_RGBA[2], 0.5)
+        vehicles = [("ownship", OWN_RGBA, None), ("intruder", INTR_RGBA, NMAC_RGBA)]
+        if it is not None:
+            vehicles += [(f"intruder{j}", faded, (NMAC_RGBA[0], NMAC_RGBA[1], NMAC_RGBA[2], 0.1))
+                         for j in range(len(it))]
+        for who, rgba, zone in vehicles:
             prims = {"spheres": [sphere(0, 0, 0, 60.0, rgba)], "arrows": [arrow(0, 0, 0, 90.0, 400.0, rgba)]}
-            if who == "intruder":   # its protected zone: the NMAC cylinder the ownship must stay out of
-                prims["cylinders"] = [disc(0, 0, 0, self._nmac_r, NMAC_RGBA)]
+            if zone is not None:   # an intruder's protected zone: the NMAC cylinder the ownship must stay out of
+                prims["cylinders"] = [disc(0, 0, 0, self._nmac_r, zone)]
             e = entity(who, st, **prims)
             e["frame_id"], e["frame_locked"] = f"s{sid:04d}/{who}", True
             ents.append(e)
         return ents
 
-    def _scene_segment(self, r, sid, ns, own, intr, connected):
-        """The segment's stretch of both tracks through the kept samples (joined to the previous
-        stretch; the ownship's agent-controlled part brighter), and markers of its events."""
+    def _scene_segment(self, r, sid, ns, tracks, connected):
+        """The segment's stretch of every track (``tracks``: (name, kept points), the ownship
+        first) joined to the previous stretch, the ownship's agent-controlled part brighter,
+        and markers of its events."""
         st = _stamp(ns)
         prev = self._last_drawn[r]
         if prev is not None:
-            own, intr = np.vstack([prev[0], own]), np.vstack([prev[1], intr])
-            connected = np.r_[prev[2], connected]
-        self._last_drawn[r] = (own[-1], intr[-1], connected[-1])
+            tracks = [(who, np.vstack([last, p])) for (who, p), last in zip(tracks, prev[0])]
+            connected = np.r_[prev[1], connected]
+        self._last_drawn[r] = ([p[-1] for _, p in tracks], connected[-1])
         seg = int(self._segment[r])
         ents = []
+        own = tracks[0][1]
         if len(own) >= 2:
             own_l = line(own, OWN_RGBA, 3.0, scale_invariant=True)
             own_l["colors"] = [_c(OWN_CONNECTED_RGBA if c else OWN_RGBA) for c in connected]
             ents.append(entity(f"ownship/track/{seg:05d}", st, lines=[own_l]))
-            ents.append(entity(f"intruder/track/{seg:05d}", st, lines=[line(intr, INTR_RGBA, 3.0,
+            for who, p in tracks[1:]:
+                ents.append(entity(f"{who}/track/{seg:05d}", st, lines=[line(p, INTR_RGBA, 3.0,
                                                                              scale_invariant=True)]))
         for name, x, y, z in self._markers[r]:
             rgba = CONFLICT_RGBA if "nmac" in name or name == "los_after" else (0.1, 0.6, 0.2, 1.0)

@@ -70,7 +70,8 @@ def test_log_reads_back_with_the_official_reader(run):
             assert f"/scenarios/{i:04d}/{t}" in topics
     assert {"/run/scenarios", "/run/outcomes"} <= topics
     run_meta = meta["fe3lite.run"]
-    assert run_meta["format"] == "fe3lite.tracklog" and run_meta["format_version"] == "2"
+    assert run_meta["format"] == "fe3lite.tracklog" and run_meta["format_version"] == "3"
+    assert run_meta["n_intruders"] == "1"
     assert json.loads(run_meta["sim_config"]) == json.loads(json.dumps(to_dict(sim.config)))   # tuples as lists
     assert run_meta["seed"] == str(SEED)
     assert json.loads(run_meta["scenario_set"])["params"]["distance_past_conflict_m"] == 1000.0
@@ -96,7 +97,7 @@ def test_every_message_conforms_to_the_schema_it_claims(run):
             validators[schema.name].validate(data)   # raises with the failing field
             checked[schema.name] = checked.get(schema.name, 0) + 1
     assert registered == fs.SCHEMAS     # the file carries exactly the schemas we validate against
-    assert set(checked) == set(fs.SCHEMAS)
+    assert set(checked) == set(fs.SCHEMAS) - {"fe3lite.IntruderSegment"}     # written with K > 1 only
     assert checked["foxglove.SceneUpdate"] >= 8 and checked["foxglove.LocationFix"] >= 16
     assert checked["fe3lite.TrackSegment"] >= 4 and checked["foxglove.FrameTransforms"] >= 8
 
