@@ -10,7 +10,10 @@ two vehicles at their closest approach, the original and the predicted conflict 
 origins and destinations, a km grid with its scale, a status panel, and time-series plots
 (range, heading offset, time to conflict, energy) with the slider's time marked. It opens
 at the time the agent connected. The all-scenarios overview colours every ownship track by
-its outcome. Every track is one batched line-segment object.
+its outcome. Every track is one batched line-segment object. A multi-intruder log (K > 1)
+shows every intruder: the primary (most urgent) one at the slider's time in orange with its
+track drawn thick and its protected zone, the others muted with faded zones, each labelled,
+and the status panel lists every intruder's time to conflict and range.
 
 The server serves viser's own web client and the scene over a websocket; it has no file
 browsing: the log is read here, never served.
@@ -212,8 +215,36 @@ class Session:
                                                     ("own", "ownship", "bottom-right"),
                                                     ("intr", "intruder", "bottom-right"),
                                                     ("closest", "", "top-left"))}
+        # multi-intruder logs only: every intruder's track, the other intruders' protected zones, labels
+        self.h_intrs = s.add_line_segments("/intruders/tracks", one, sc.OTHER_INTR_RGB, thickness=2.5,
+                                           thickness_units="screen", visible=False)
+        self.h_zones = s.add_line_segments("/intruders/protected_zones", one, sc.OTHER_ZONE_RGB, thickness=1.5,
+                                           thickness_units="screen", visible=False)
+        self.h_ilabels = []
+        self._k = 1             # intruders the K-sized objects (routes, ends, vehicles, arrows) are built for
         self.h_scale = []
         self._colors = {}
+
+    def _size_for(self, k):
+        """Rebuild the objects whose size is the number of intruders (the web client takes a size
+        only at creation): routes, origins/destinations, vehicles, heading arrows, labels."""
+        s = self.client.scene
+        for h in (self.h_routes, self.h_ends, self.h_vehicles, self.h_arrows, *self.h_ilabels):
+            h.remove()
+        self.h_routes = s.add_line_segments("/routes", np.zeros((1 + k, 2, 3), np.float32), sc.ROUTE_RGB,
+                                            thickness=1.5, thickness_units="screen")
+        self.h_arrows = s.add_line_segments("/heading_arrows", np.zeros((3 * (1 + k), 2, 3), np.float32),
+                                            np.zeros((3 * (1 + k), 2, 3), np.uint8), thickness=3.0,
+                                            thickness_units="screen")
+        self.h_ends = s.add_point_cloud("/origins_destinations", np.zeros((2 + 2 * k, 3), np.float32),
+                                        np.zeros((2 + 2 * k, 3), np.uint8), point_size=0.18, point_shape="square")
+        self.h_vehicles = s.add_point_cloud("/vehicles", np.zeros((1 + k, 3), np.float32),
+                                            np.array([sc.OWN_RGB] + [sc.INTR_RGB] * k, np.uint8), point_size=0.14,
+                                            point_shape="circle")
+        self.h_ilabels = [s.add_label(f"/labels/intruder{j}", f"intruder {j}", font_size_mode="screen",
+                                      anchor="bottom-right") for j in range(k)] if k > 1 else []
+        self.h_labels["intr"].visible = k == 1          # with K > 1 every intruder has its own label
+        self._k = k
 
     def _build_gui(self, first):
         g = self.client.gui
@@ -236,7 +267,11 @@ class Session:
             "<span style='color:#d91a1a'>&#9675;</span> intruder's protected zone (NMAC radius) &nbsp; "
             "<span style='color:#d91a1a'>&#8212;</span> closest approach &nbsp; "
             "<span style='color:#d91a1a'>&#215;</span> conflict point  \n"
-            f"grid: {GRID_CELL_KM:g} km cells, {GRID_SECTION_KM:g} km lines; x east, y north, km  \n"
+            + (f"<span style='color:{_hex(sc.OTHER_INTR_RGB)}'>&#9632;</span> other intruders &nbsp; "
+               f"<span style='color:{_hex(sc.OTHER_ZONE_RGB)}'>&#9675;</span> their protected zones &nbsp; "
+               f"<span style='color:{_hex(sc.GONE_RGB)}'>&#9679;</span> arrived (left); orange, thick: the primary "
+               "(most urgent) intruder  \n" if any(tr.n_intruders > 1 for tr in self.log.ordered()) else "")
+            + f"grid: {GRID_CELL_KM:g} km cells, {GRID_SECTION_KM:g} km lines; x east, y north, km  \n"
             f"overview, by outcome: {outcome_key}")
         with g.add_folder("Plots against time", expand_by_default=True):
             self.g_plots = {col: g.add_uplot(self._plot_data(first, col, scale, 0.0),
@@ -333,12 +368,15 @@ class Session:
             t_end = _t_end(tr)
             if time_s is None:
                 time_s = _connect_time(tr)
+            k = tr.n_intruders
             with self._atomic():
+                if k != self._k:
+                    self._size_for(k)
                 self._set(self.h_routes, sc.route_segments(info), sc.ROUTE_RGB)
-                ends = sc.to_scene(np.array([info["own_start"], info["own_dest"], info["intr_start"],
-                                             info["intr_dest"]], dtype=np.float64))
+                ends = sc.to_scene(np.array([info["own_start"], info["own_dest"],
+                                             *(p for route in tr.intruder_routes for p in route)], dtype=np.float64))
                 self.h_ends.points = ends
-                self.h_ends.colors = np.array([sc.OWN_RGB, sc.OWN_RGB, sc.INTR_RGB, sc.INTR_RGB], np.uint8)
+                self.h_ends.colors = np.array([sc.OWN_RGB, sc.OWN_RGB] + [sc.INTR_RGB] * (2 * k), np.uint8)
                 cp = sc.to_scene(np.array(info["conflict_point"], dtype=np.float64))
                 self._set(self.h_conflict, sc.cross_segments(cp, 0.12), sc.CONFLICT_RGB)
                 lift = np.array([0.08, -0.08, 0.0], np.float32)
@@ -352,6 +390,13 @@ class Session:
                                                 8.0)
                 self.h_intr = self._replace(self.h_intr, "/intruder/track", cap, sc.INTR_RGB, 4.0)
                 self._cap = cap
+                self._ixyz = sc.to_scene(tr.intruder_xyz)
+                if k > 1:
+                    self.h_intrs = self._replace(self.h_intrs, "/intruders/tracks", k * cap, sc.OTHER_INTR_RGB, 2.5)
+                    self.h_zones = self._replace(self.h_zones, "/intruders/protected_zones", k * 64,
+                                                 sc.OTHER_ZONE_RGB, 1.5)
+                else:
+                    self.h_intrs.visible = self.h_zones.visible = False
                 self.g_time.max = t_end
                 self.g_time.value = float(min(max(time_s, 0.0), t_end))
                 if self._label_of(tr) != self.g_scenario.value:
@@ -359,15 +404,15 @@ class Session:
             self.draw(float(self.g_time.value))
 
     def _closest_approach(self, tr):
-        rng = tr.columns["range_m"]
         label = self.h_labels["closest"]
-        if not len(tr) or not np.isfinite(rng).any():
+        ca = sc.closest_approach(tr)
+        if ca is None:
             self.h_closest.visible, label.visible = False, False
             return
-        k = int(np.nanargmin(rng))
-        a, b = sc.to_scene(tr.own[k]), sc.to_scene(tr.intr[k])
+        k, j, d = ca
+        a, b = sc.to_scene(tr.own[k]), sc.to_scene(tr.intruder_xyz[k, j])
         self._set(self.h_closest, np.stack([a, b])[None].astype(np.float32), sc.CONFLICT_RGB)
-        label.text = f"closest {rng[k]:.0f} m at t = {tr.t[k]:.0f} s"
+        label.text = f"closest {d:.0f} m at t = {tr.t[k]:.0f} s" + (f" (intruder {j})" if tr.n_intruders > 1 else "")
         label.position = tuple(float(v) for v in b + np.array([0.1, -0.15, 0.0]))    # by the intruder's end
         label.visible = True
 
@@ -375,6 +420,9 @@ class Session:
         with self._lock:
             tr = self.current
             if len(tr) == 0:
+                return
+            if tr.n_intruders > 1:
+                self._draw_multi(tr, t_now)
                 return
             own, intr = sc.to_scene(tr.own), sc.to_scene(tr.intr)
             seg, conn = sc.split_track(tr.t, own, tr.connected, t_now)
@@ -401,6 +449,49 @@ class Session:
                 self.g_status.content = sc.status_markdown(tr, t_now)
                 for col, _label, _unit, scale, _color in PLOTS:
                     self.g_plots[col].data = self._plot_data(tr, col, scale, t_now)
+
+    def _draw_multi(self, tr, t_now):
+        """draw() for a multi-intruder log: every intruder, the primary highlighted."""
+        own = sc.to_scene(tr.own)
+        seg, conn = sc.split_track(tr.t, own, tr.connected, t_now)
+        po = sc.position_at(tr.t, own, t_now)
+        k = sc.index_at(tr.t, t_now)
+        pos, head, gone, p = sc.intruder_states(tr, t_now)
+        iseg, _ = sc.split_track(tr.t, self._ixyz[:, p], np.zeros(len(tr), bool), t_now)
+        every, _ = sc.intruder_track_segments(tr, t_now, self._cap)
+        r_nmac = tr.info.get("nmac_radius_m", 152.4) * sc.M_TO_SCENE
+        zones = np.concatenate([np.broadcast_to(pos[j], (64, 2, 3)) if (j == p or gone[j])
+                                else sc.circle_segments(pos[j], r_nmac) for j in range(len(pos))])
+        rgb = [sc.GONE_RGB if gone[j] else sc.INTR_RGB if j == p else sc.OTHER_INTR_RGB for j in range(len(pos))]
+        arrows = np.concatenate([sc.arrow_segments(po, tr.columns["own_heading_deg"][k], 0.45)]
+                                + [np.broadcast_to(pos[j], (3, 2, 3)) if gone[j]
+                                   else sc.arrow_segments(pos[j], head[j], 0.45) for j in range(len(pos))])
+        arrow_rgb = np.concatenate([sc.colors_for(3, sc.OWN_RGB)] + [sc.colors_for(3, c) for c in rgb])
+        pred = sc.predicted_conflict(tr, k)
+        with self._atomic():
+            self._move(self.h_own, seg)
+            self._move(self.h_own_conn, conn)
+            self._move(self.h_intr, iseg)
+            self.h_intrs.points = every
+            self.h_intrs.colors = self._colors["/intruders/tracks"].copy()
+            self.h_intrs.visible = True
+            self.h_zones.points = zones.astype(np.float32)
+            self.h_zones.colors = self._colors["/intruders/protected_zones"].copy()
+            self.h_zones.visible = True
+            self._set(self.h_zone, None if gone[p] else sc.circle_segments(pos[p], r_nmac), sc.NMAC_RGB)
+            self._set(self.h_pred, None if pred is None else sc.cross_segments(pred, 0.07), sc.CONFLICT_RGB)
+            self.h_arrows.points = arrows.astype(np.float32)
+            self.h_arrows.colors = sc.srgb_to_linear(arrow_rgb)
+            self.h_vehicles.points = np.concatenate([po[None], pos]).astype(np.float32)
+            self.h_vehicles.colors = np.array([sc.OWN_RGB] + rgb, np.uint8)
+            lift = np.array([-0.08, 0.08, 0.0], np.float32)
+            self.h_labels["own"].position = tuple(float(v) for v in po + lift)
+            for j, h in enumerate(self.h_ilabels):
+                h.text = f"intruder {j}" + (" (primary)" if j == p else " (arrived)" if gone[j] else "")
+                h.position = tuple(float(v) for v in pos[j] + lift)
+            self.g_status.content = sc.status_markdown(tr, t_now)
+            for col, _label, _unit, scale, _color in PLOTS:
+                self.g_plots[col].data = self._plot_data(tr, col, scale, t_now)
 
     def _draw_overview(self):
         with self._lock, self._atomic():

@@ -1,9 +1,11 @@
 """Read an fe3lite trajectory log (MCAP) into per-scenario NumPy tracks.
 
 Reads the raw JSON channels only (``/run/scenarios``, ``/run/outcomes``,
-``/scenarios/NNNN/track`` — the samples as columns, one message per stretch of flight —
-and ``/scenarios/NNNN/events``; also the one-message-per-sample ``/scenarios/NNNN/state`` of
-format version 1); the Foxglove channels in the same file are for Foxglove. Reads sequentially (no summary needed), so a file whose writer was
+``/scenarios/NNNN/track`` — the samples as columns, one message per stretch of flight —,
+``/scenarios/NNNN/events`` and, in multi-intruder logs (format 3, K > 1),
+``/scenarios/NNNN/intruders``; also the one-message-per-sample ``/scenarios/NNNN/state`` of
+format version 1); the Foxglove channels in the same file are for Foxglove. Versions 1 to
+``FORMAT_VERSION`` are read; a newer one is refused. Reads sequentially (no summary needed), so a file whose writer was
 killed (no summary, a cut-off last chunk) still yields everything up to its last complete
 chunk, and ``TrackLog.truncated`` says so. Anything that is not a readable log raises
 ``LogError`` with a one-line message naming the file and the problem.
@@ -20,6 +22,7 @@ import numpy as np
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 FORMAT = "fe3lite.tracklog"
+FORMAT_VERSION = 3          # the newest format this reader knows (1: a message per sample; 2: columns; 3: + K > 1)
 STATE_TOPIC_PREFIX = "/scenarios/"
 CONNECTED = "CONNECTED"
 
@@ -27,6 +30,9 @@ CONNECTED = "CONNECTED"
 FLOAT_FIELDS = ("time_s", "own_x", "own_y", "own_alt", "intr_x", "intr_y", "intr_alt", "own_heading_deg",
                 "intr_heading_deg", "own_energy_j", "own_path_m", "dist_to_dest_m", "offset_deg", "range_m",
                 "t_cpa_s", "d_cpa_m", "time_to_conflict_s", "agent_time_s", "reward")
+# per-intruder fields of a multi-intruder log (fe3lite.IntruderSegment), kept as (n, K) arrays
+INTRUDER_FLOAT_FIELDS = ("x", "y", "heading_deg", "range_m", "t_cpa_s", "d_cpa_m", "time_to_conflict_s")
+INTRUDER_BOOL_FIELDS = ("arrived", "conflict")
 
 
 class LogError(Exception):
@@ -45,9 +51,31 @@ class ScenarioTrack:
     interpolated: np.ndarray           # (n,) bool
     events: list = field(default_factory=list)
     outcome: dict | None = None
+    intruders: dict | None = None      # K > 1: INTRUDER_*_FIELDS -> (n, K) arrays; None for a pairwise log
+    primary: np.ndarray | None = None  # K > 1: (n,) the most urgent intruder at each sample
 
     def __len__(self):
         return len(self.phase)
+
+    @property
+    def n_intruders(self) -> int:
+        return 1 if self.intruders is None else self.intruders["x"].shape[1]
+
+    @property
+    def intruder_xyz(self) -> np.ndarray:
+        """(n, K, 3) every intruder's position (K = 1: the pairwise intruder), metres."""
+        if self.intruders is None:
+            return self.intr[:, None, :]
+        alt = np.array([q["start"][2] for q in self.info["intruders"]], dtype=np.float64)
+        c = self.intruders
+        return np.stack([c["x"], c["y"], np.broadcast_to(alt, c["x"].shape)], axis=2)
+
+    @property
+    def intruder_routes(self) -> list:
+        """[(start xyz, destination xyz)] of every intruder (one entry for a pairwise log)."""
+        if self.intruders is None:
+            return [(self.info["intr_start"], self.info["intr_dest"])]
+        return [(q["start"], q["dest"]) for q in self.info["intruders"]]
 
     @property
     def t(self):
@@ -137,6 +165,8 @@ def _kind(topic):
     if topic.startswith(STATE_TOPIC_PREFIX):
         if topic.endswith("/track"):
             return "track"
+        if topic.endswith("/intruders"):
+            return "intruders"
         if topic.endswith("/state"):
             return "state"
         if topic.endswith("/events"):
@@ -209,7 +239,7 @@ def read_log(path) -> TrackLog:
 
     path = check_file(path)
     kinds, metadata, warnings = {}, {}, []
-    infos, outcomes, samples, segments, events = {}, {}, {}, {}, {}
+    infos, outcomes, samples, segments, events, isegments = {}, {}, {}, {}, {}, {}
     complete, cut, count, bad_json = False, None, 0, 0
 
     def take(kind, payload):
@@ -227,6 +257,8 @@ def read_log(path) -> TrackLog:
             outcomes[sid] = msg
         elif kind == "track":
             segments.setdefault(sid, []).append(msg)
+        elif kind == "intruders":
+            isegments.setdefault(sid, []).append(msg)
         elif kind == "state":
             samples.setdefault(sid, []).append(msg)
         else:
@@ -280,6 +312,8 @@ def read_log(path) -> TrackLog:
     run = metadata.get("fe3lite.run")
     if run is not None and run.get("format") != FORMAT:
         raise LogError(f"{path}: metadata format is {run.get('format')!r}, expected {FORMAT!r}")
+    if run is not None:
+        _check_version(path, run.get("format_version", 1))
     if not infos:
         if cut is not None or not complete:
             raise LogError(f"{path}: the log ends before its first complete scenario (the run stopped, or has not "
@@ -290,8 +324,8 @@ def read_log(path) -> TrackLog:
     scenarios = {}
     for sid in sorted(infos):
         if sid in segments:
-            scenarios[sid] = _track_from_segments(sid, infos[sid], segments[sid], events.get(sid, []),
-                                                  outcomes.get(sid))
+            scenarios[sid] = _track_from_segments(path, sid, infos[sid], segments[sid], events.get(sid, []),
+                                                  outcomes.get(sid), isegments.get(sid))
         else:
             scenarios[sid] = _track(sid, infos[sid], samples.get(sid, []), events.get(sid, []), outcomes.get(sid))
     return TrackLog(path, metadata, scenarios, truncated=not complete, warnings=warnings, messages=count)
@@ -308,8 +342,62 @@ def _track(sid, info, rows, evs, outcome) -> ScenarioTrack:
                          outcome)
 
 
-def _track_from_segments(sid, info, segs, evs, outcome) -> ScenarioTrack:
+def _check_version(path, v):
+    """Refuse a format version this reader does not know (a newer fe3lite wrote it, or it is garbage)."""
+    try:
+        version = int(v)
+    except (TypeError, ValueError):
+        raise LogError(f"{path}: metadata format_version={v!r} is invalid: must be an integer "
+                       f"1..{FORMAT_VERSION}") from None
+    if not 1 <= version <= FORMAT_VERSION:
+        raise LogError(f"{path}: format version {version} is not supported: this viewer reads versions "
+                       f"1..{FORMAT_VERSION} (a newer fe3lite wrote it? update this one)")
+
+
+def _intruder_columns(path, sid, info, segs, isegs):
+    """The track segments that have their intruder segment (a file cut between the two loses the
+    last one), and the intruders' (n, K) columns and primary over those segments."""
+    k = info.get("n_intruders")
+    routes = info.get("intruders")
+    where = f"{path}: scenario {sid}"
+    if not isinstance(k, int) or isinstance(k, bool) or k < 2 or not isinstance(routes, list) or len(routes) != k:
+        raise LogError(f"{where}: has intruder segments but its ScenarioInfo n_intruders={k!r} / intruders "
+                       "do not describe K >= 2 intruders")
+    by_seg = {m.get("segment"): m for m in isegs}
+    segs = [m for m in segs if m.get("segment") in by_seg]
+    cols = {name: [] for name in (*INTRUDER_FLOAT_FIELDS, *INTRUDER_BOOL_FIELDS)}
+    primary = []
+    for m in segs:
+        im = by_seg[m.get("segment")]
+        n = len(m.get("time_s", ()))
+        tracks, prim = im.get("intruders"), im.get("primary")
+        if not isinstance(tracks, list) or len(tracks) != k or not isinstance(prim, list) or len(prim) != n:
+            raise LogError(f"{where}: intruder segment {m.get('segment')} does not hold {k} intruders and "
+                           f"{n} samples (as its track segment)")
+        try:
+            for name in cols:
+                block = [[np.nan if v is None else v for v in tr[name]] for tr in tracks]
+                if any(len(b) != n for b in block):
+                    raise ValueError(name)
+                cols[name].append(np.array(block, dtype=np.float64).T.reshape(n, k))
+            primary.append(np.array(prim, dtype=np.int64))
+        except (KeyError, TypeError, ValueError) as e:
+            raise LogError(f"{where}: intruder segment {m.get('segment')}: field {e} is missing or not {n} "
+                           "numbers per intruder") from None
+    out = {name: (np.concatenate(v) if v else np.zeros((0, k))) for name, v in cols.items()}
+    for name in INTRUDER_BOOL_FIELDS:
+        out[name] = out[name] != 0
+    prim = np.concatenate(primary) if primary else np.zeros(0, np.int64)
+    if len(prim) and (prim.min() < 0 or prim.max() >= k):
+        raise LogError(f"{where}: a primary intruder index is outside 0..{k - 1}")
+    return segs, out, prim
+
+
+def _track_from_segments(path, sid, info, segs, evs, outcome, isegs=None) -> ScenarioTrack:
     segs = sorted(segs, key=lambda m: m.get("segment", 0))
+    intruders = primary = None
+    if isegs:
+        segs, intruders, primary = _intruder_columns(path, sid, info, segs, isegs)
     cols = {k: np.array([np.nan if v is None else v for m in segs for v in m.get(k, ())], dtype=np.float64)
             for k in FLOAT_FIELDS}
     n = len(cols["time_s"])
@@ -320,5 +408,8 @@ def _track_from_segments(sid, info, segs, evs, outcome) -> ScenarioTrack:
         raise LogError(f"scenario {sid}: track segments have columns of different lengths")
     order = np.argsort(cols["time_s"], kind="stable")
     cols = {k: v[order] for k, v in cols.items()}
+    if intruders is not None:
+        intruders = {k: v[order] for k, v in intruders.items()}
+        primary = primary[order]
     return ScenarioTrack(sid, info, cols, phase[order], action[order], interp[order],
-                         sorted(evs, key=lambda e: e.get("time_s", 0.0)), outcome)
+                         sorted(evs, key=lambda e: e.get("time_s", 0.0)), outcome, intruders, primary)

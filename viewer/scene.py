@@ -5,6 +5,10 @@ Pure NumPy, no viser: each function returns arrays that map one-to-one onto a vi
 shape (M, 2, 3) uint8), so that a whole track is one scene object, never one per point, and
 the functions are unit-tested without a server or a browser.
 
+Multi-intruder logs (K > 1): every intruder is drawn, the primary (the most urgent one at
+the slider's time) in the intruder colour with its protected zone, the others muted with
+faded zones; pairwise logs draw as they always have.
+
 Scene units are kilometres (x east, y north, z up), so that a 10 km scenario sits in a
 comfortable range for the camera; the altitude is exaggerated by ``Z_EXAGGERATION``.
 """
@@ -18,7 +22,10 @@ Z_EXAGGERATION = 1.0
 
 OWN_RGB = (31, 97, 217)          # ownship: blue
 OWN_CONNECTED_RGB = (0, 191, 255)  # connected segment: bright blue, drawn thicker
-INTR_RGB = (255, 140, 13)        # intruder: orange
+INTR_RGB = (255, 140, 13)        # intruder: orange (with K > 1: the primary intruder)
+OTHER_INTR_RGB = (214, 171, 122)  # K > 1: the other intruders, muted orange
+GONE_RGB = (190, 190, 190)        # K > 1: an intruder that reached its destination and left
+OTHER_ZONE_RGB = (240, 170, 170)  # K > 1: the other intruders' protected zones, faded red
 ROUTE_RGB = (160, 160, 160)
 CONFLICT_RGB = (217, 26, 26)
 NMAC_RGB = (217, 26, 26)
@@ -122,9 +129,82 @@ def arrow_segments(pos, heading_deg, length) -> np.ndarray:
 
 
 def route_segments(info) -> np.ndarray:
-    """The two original routes (origin -> destination) of a scenario, in scene units: (2, 2, 3)."""
-    return to_scene(np.array([[info["own_start"], info["own_dest"]], [info["intr_start"], info["intr_dest"]]],
-                             dtype=np.float64))
+    """The original routes (origin -> destination) of a scenario, in scene units: (1 + K, 2, 3),
+    the ownship's first (K = 1 for a pairwise log)."""
+    intr = [[q["start"], q["dest"]] for q in info["intruders"]] if info.get("intruders") else \
+        [[info["intr_start"], info["intr_dest"]]]
+    return to_scene(np.array([[info["own_start"], info["own_dest"]], *intr], dtype=np.float64))
+
+
+def primary_at(track, k) -> int:
+    """The primary (most urgent) intruder at sample k: 0 for a pairwise log."""
+    if track.primary is None or len(track.primary) == 0:
+        return 0
+    return int(track.primary[min(max(k, 0), len(track.primary) - 1)])
+
+
+def closest_approach(track):
+    """(sample k, intruder j, range m) of the closest approach to any intruder still in the
+    airspace (pairwise: the range column), or None when no range is known."""
+    if track.intruders is None:
+        rng = track.columns["range_m"]
+        if not len(track) or not np.isfinite(rng).any():
+            return None
+        k = int(np.nanargmin(rng))
+        return k, 0, float(rng[k])
+    rng = np.where(track.intruders["arrived"], np.nan, track.intruders["range_m"])
+    if not rng.size or not np.isfinite(rng).any():
+        return None
+    k, j = np.unravel_index(int(np.nanargmin(rng)), rng.shape)
+    return int(k), int(j), float(rng[k, j])
+
+
+def intruder_states(track, t_now):
+    """Every intruder at t_now: (K, 3) positions (scene units), (K,) headings (deg), (K,) gone
+    (arrived: it left the airspace), and the primary's index."""
+    k = index_at(track.t, t_now)
+    if track.intruders is None:
+        pos = position_at(track.t, to_scene(track.intr), t_now)[None] if len(track) else np.zeros((1, 3), np.float32)
+        return pos, np.array([track.columns["intr_heading_deg"][k]]), np.zeros(1, bool), 0
+    xyz = to_scene(track.intruder_xyz)
+    pos = np.stack([position_at(track.t, xyz[:, j], t_now) for j in range(xyz.shape[1])])
+    return pos, track.intruders["heading_deg"][k], track.intruders["arrived"][k], primary_at(track, k)
+
+
+def intruder_track_segments(track, t_now, capacity):
+    """Every intruder's track flown up to t_now as one fixed-size (K * capacity, 2, 3) array
+    (each intruder's unused rest collapsed onto its last point), and the primary's index."""
+    xyz = to_scene(track.intruder_xyz)
+    out = np.zeros((xyz.shape[1], capacity, 2, 3), np.float32)
+    for j in range(xyz.shape[1]):
+        seg, _ = split_track(track.t, xyz[:, j], np.zeros(len(track), bool), t_now)
+        seg = seg[:capacity]
+        if len(seg):
+            out[j, :len(seg)] = seg
+            out[j, len(seg):] = seg[-1, 1]
+        elif len(xyz):
+            out[j] = xyz[0, j]
+    return out.reshape(-1, 2, 3), primary_at(track, index_at(track.t, t_now))
+
+
+def intruder_lines(track, k, look=None) -> list:
+    """Status-panel lines of every intruder at sample k (K > 1), the primary first, then by urgency."""
+    c = track.intruders
+    look = track.info.get("lookahead_s", 180.0) if look is None else look
+    p = primary_at(track, k)
+    tc, rng = c["time_to_conflict_s"][k], c["range_m"][k]
+    order = sorted(range(track.n_intruders), key=lambda j: (j != p, bool(c["arrived"][k, j]),
+                                                           not c["conflict"][k, j], tc[j], rng[j]))
+    lines = []
+    for j in order:
+        if c["arrived"][k, j]:
+            what = "arrived (left the airspace)"
+        else:
+            t_txt = fmt(tc[j], ".1f", " s") if c["conflict"][k, j] and tc[j] < look else "none predicted"
+            what = f"time to conflict **{t_txt}**, range {fmt(rng[j], '.0f', ' m')}" if j == p else \
+                f"time to conflict {t_txt}, range {fmt(rng[j], '.0f', ' m')}"
+        lines.append(f"{'**primary** ' if j == p else ''}intruder {j}: {what}")
+    return lines
 
 
 def overview_segments(tracks, which="own"):
@@ -176,6 +256,10 @@ def status_markdown(track, t_now) -> str:
         f"time to conflict: **{tc_txt}**",
         f"range: {fmt(c['range_m'][k], '.0f', ' m')} &nbsp; energy: {fmt(c['own_energy_j'][k] / 1000.0, '.2f', ' kJ')}",
     ]
+    if track.intruders is not None:
+        lines[2] = f"time to conflict (primary, intruder {primary_at(track, k)}): **{tc_txt}**"
+        lines.append(f"{track.n_intruders} intruders:")
+        lines += [f"&nbsp; {x}" for x in intruder_lines(track, k, look)]
     o = track.outcome
     if o is not None:
         lines.append(f"outcome: **{track.outcome_name}**, \u0394E_t {fmt(track.extra_energy_kj, '+.2f', ' kJ')}, "
@@ -200,7 +284,7 @@ def predicted_conflict(track, k):
 
 def bounds(tracks):
     """(centre, half-extent) of every track and route in scene units, for the camera."""
-    pts = [to_scene(tr.own) for tr in tracks] + [to_scene(tr.intr) for tr in tracks]
+    pts = [to_scene(tr.own) for tr in tracks] + [to_scene(tr.intruder_xyz.reshape(-1, 3)) for tr in tracks]
     pts += [route_segments(tr.info).reshape(-1, 3) for tr in tracks]
     pts = [p for p in pts if len(p)]
     if not pts:
