@@ -5,6 +5,8 @@
     # a trained policy on a scenario file
     uv run python experiments/log_tracks.py eval --checkpoint runs/x/checkpoints/last.pt --scenarios val.json \\
         --out runs/x/val.mcap
+    # K = 4 intruders per scenario (the 'multi' family): every intruder is logged and drawn
+    uv run python experiments/log_tracks.py eval --generator multi --intruders 4 --count 20 --out runs/demo/multi.mcap
     # live mode: fly one scenario at 10x real time, flushing every step, and open the viewer on it
     uv run python experiments/log_tracks.py live --checkpoint runs/x/checkpoints/last.pt --scenario-index 3 --serve
 
@@ -12,6 +14,12 @@ Policies: ``route`` (hold the original route: offset 0; the paper's routes colli
 ends in NMAC), ``offset:<deg>`` (a constant heading offset as a policy chooses it, in the
 mirrored route frame, so the same turn relative to the intruder's side), or
 ``--checkpoint PATH`` (greedy policy of a DDQN checkpoint).
+
+Scenarios: ``--scenarios FILE`` (a scenario-set JSON of any number of intruders), or
+generated: ``--generator paper`` (the memorandum's pairwise family) or ``--generator multi
+--intruders K`` (K intruders converging on the ownship's route; K = 1 is the paper family).
+The simulator gets as many intruders as the scenarios have; ``--obs-intruders k`` sets how
+many neighbours the observation holds (default: what the checkpoint's network takes, else 0).
 
 The simulator runs here; the viewer (``python -m viewer FILE --follow``) is a separate
 process that only reads the file, so live mode never puts the simulator in the viewer.
@@ -73,8 +81,36 @@ def load_scenarios(args):
     import fe3lite
 
     if args.scenarios:
+        if args.generator != "paper" or args.intruders is not None:
+            raise fe3lite.ScenarioError("--generator / --intruders describe generated scenarios: give them "
+                                        "without --scenarios (a scenario file holds its own intruders)")
         return fe3lite.ScenarioSet.load(args.scenarios)
-    return fe3lite.generate("paper", args.count, seed=args.seed, params={"side": args.side})
+    if args.generator == "paper":
+        if args.intruders not in (None, 1):
+            raise fe3lite.ScenarioError(f"--intruders {args.intruders} needs --generator multi (the paper family "
+                                        "has one intruder)")
+        return fe3lite.generate("paper", args.count, seed=args.seed, params={"side": args.side})
+    params = {"paper": {"side": args.side}}
+    if args.intruders is not None:
+        params["n_intruders"] = args.intruders
+    return fe3lite.generate("multi", args.count, seed=args.seed, params=params)
+
+
+def sim_config(args, n_intruders):
+    """The simulator's config for scenarios of n_intruders intruders; the observed neighbours from
+    --obs-intruders, else from the checkpoint's observation size (10 + 8 per neighbour)."""
+    import fe3lite
+
+    k = args.obs_intruders
+    if k is None and args.checkpoint:
+        from rl.policy import CheckpointError, read_checkpoint
+
+        try:
+            obs_dim = int(read_checkpoint(args.checkpoint)["net"]["obs_dim"])
+        except CheckpointError as e:
+            raise SystemExit(f"error: {e}") from None
+        k = max(0, (obs_dim - fe3lite.OBS_DIM) // 8)
+    return fe3lite.SimConfig(n_intruders=n_intruders, obs_intruders=k or 0)
 
 
 def _parser():
@@ -88,7 +124,14 @@ def _parser():
         s.add_argument("--scenarios", default=None, help="scenario-set JSON file (default: generate 'paper')")
         s.add_argument("--count", type=int, default=20, help="scenarios to generate without --scenarios")
         s.add_argument("--seed", type=int, default=0)
-        s.add_argument("--side", default="both", choices=("right", "left", "both"))
+        s.add_argument("--side", default="both", choices=("right", "left", "both"),
+                       help="side of the (first) intruder in generated scenarios")
+        s.add_argument("--generator", default="paper", choices=("paper", "multi"),
+                       help="scenario family to generate without --scenarios (multi: K intruders)")
+        s.add_argument("--intruders", type=int, default=None, metavar="K",
+                       help="intruders per scenario with --generator multi (1..64; default 4)")
+        s.add_argument("--obs-intruders", type=int, default=None, metavar="k",
+                       help="neighbours in the observation (default: what --checkpoint takes, else 0)")
         s.add_argument("--origin", default="37.4152,-122.0647",
                        help="geodetic origin 'lat,lon[,alt]' of the scenario frame (Foxglove Map panel)")
         s.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
@@ -126,7 +169,11 @@ def main(argv=None) -> int:
               f"(0..{len(scen) - 1})", file=sys.stderr)
         return 2
     fe3lite.runtime.init(args.arch)
-    cfg = fe3lite.SimConfig()
+    try:
+        cfg = sim_config(args, scen.n_intruders)
+    except fe3lite.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     policy = make_policy(args, cfg)
     meta = {"command": " ".join(sys.argv), "policy": policy.__name__, "seed": scen.seed}
     scene = not args.no_scene

@@ -2,7 +2,8 @@
 
 Ownship blue with its agent-controlled (connected) part drawn thicker and brighter, intruder
 orange, original routes dashed grey, origins (O) and destinations (D), the original conflict
-point, and the NMAC circle around the ownship at the closest approach. Matplotlib's Agg
+point, and the NMAC circle around the ownship at the closest approach. A multi-intruder log
+draws every intruder (labelled with its index; the closest approach is to any of them). Matplotlib's Agg
 backend, so it works without a display.
 """
 
@@ -29,8 +30,9 @@ def plot_scenario(track, path, *, dpi: int = 150, title: str | None = None):
     km = sc.M_TO_SCENE
     fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=dpi)
     try:
-        for start, dest, rgb in ((info["own_start"], info["own_dest"], sc.OWN_RGB),
-                                 (info["intr_start"], info["intr_dest"], sc.INTR_RGB)):
+        routes = [(info["own_start"], info["own_dest"], sc.OWN_RGB)]
+        routes += [(a, b, sc.INTR_RGB) for a, b in track.intruder_routes]
+        for start, dest, rgb in routes:
             ax.plot([start[0] * km, dest[0] * km], [start[1] * km, dest[1] * km], "--", color="0.65", lw=1.0,
                     zorder=1)
             ax.plot(start[0] * km, start[1] * km, "s", color=_rgb(rgb), ms=7, zorder=4)
@@ -42,7 +44,6 @@ def plot_scenario(track, path, *, dpi: int = 150, title: str | None = None):
                 label="original conflict point")
         if len(track):
             own = track.own[:, :2] * km
-            intr = track.intr[:, :2] * km
             seg = sc.polyline_segments(np.c_[own, np.zeros(len(own))])[:, :, :2]
             conn = track.connected[:len(seg)]
             # the whole track as one line (no joints between segments), the connected part on top
@@ -52,14 +53,22 @@ def plot_scenario(track, path, *, dpi: int = 150, title: str | None = None):
                                                  zorder=3))
             ax.plot([], [], color=_rgb(sc.OWN_RGB), lw=2, label="ownship")
             ax.plot([], [], color=_rgb(sc.OWN_CONNECTED_RGB), lw=4, label="ownship, connected (agent)")
-            ax.plot(intr[:, 0], intr[:, 1], color=_rgb(sc.INTR_RGB), lw=2.0, zorder=2, label="intruder")
-            rng = track.columns["range_m"]
-            if np.isfinite(rng).any():
-                k = int(np.nanargmin(rng))
+            every = track.intruder_xyz[:, :, :2] * km
+            for j in range(every.shape[1]):
+                ax.plot(every[:, j, 0], every[:, j, 1], color=_rgb(sc.INTR_RGB), lw=2.0, zorder=2,
+                        label="intruder" if j == 0 else None)
+                if every.shape[1] > 1:
+                    ax.annotate(f"{j}", tuple(every[0, j]), textcoords="offset points", xytext=(-10, -12),
+                                color=_rgb(sc.INTR_RGB))
+            ca = sc.closest_approach(track)
+            if ca is not None:
+                k, j, d = ca
+                intr = every[:, j]
                 r = info.get("nmac_radius_m", 152.4) * km
                 circ = sc.circle_segments((own[k, 0], own[k, 1], 0.0), r)
+                who = f", intruder {j}" if every.shape[1] > 1 else ""
                 ax.plot(circ[:, 0, 0], circ[:, 0, 1], color=_rgb(sc.NMAC_RGB), lw=1.2, zorder=4,
-                        label=f"NMAC circle at closest approach ({rng[k]:.0f} m)")
+                        label=f"NMAC circle at closest approach ({d:.0f} m{who})")
                 ax.plot([own[k, 0], intr[k, 0]], [own[k, 1], intr[k, 1]], ":", color=_rgb(sc.NMAC_RGB), lw=1.0)
         e = track.extra_energy_kj
         energy = f", \u0394E_t {e:+.2f} kJ" if math.isfinite(e) else ""
