@@ -34,3 +34,41 @@ def short_log(tmp_path_factory):
         out = tracklog.log_rollout(sim, scen, mixed_policy, path, {"run": "test", "seed": SEED}, origin=ORIGIN)
         _cache["log"] = (path, out, sim, scen)
     return _cache["log"]
+
+
+MULTI_K = 3
+MULTI_PARAMS = {"n_intruders": MULTI_K, "crossing_distance_m": [1500.0, 4500.0], "paper": PARAMS}
+
+
+def multi_log(tmp_path_factory):
+    """(path, recorder, truth, scenarios) of a short K = 3 run ('multi' family, 4 scenarios,
+    batch 3: two batches, one padded), written once per process. truth[sid] lists what the
+    simulator held after every reset/step/flyout call for that scenario: (time_s,
+    intruders (K, len(layout.INTRUDER)), primary, pairwise intr_x, intr_y)."""
+    if "multi" not in _cache:
+        from fe3lite import rollout
+        from fe3lite.layout import S
+
+        d = tmp_path_factory.mktemp("tracklog_multi")
+        path = os.path.join(d, "multi.mcap")
+        scen = fe3lite.generate("multi", 4, seed=SEED, params=MULTI_PARAMS)
+        sim = fe3lite.Simulator(3, fe3lite.SimConfig(n_intruders=MULTI_K))
+        truth = {}
+        first = [0]
+        with tracklog.TrackLogger(path, metadata={"run": "multi"}, origin=ORIGIN, scenarios=scen,
+                                  recorder=tracklog.TrackRecorder()) as log:
+            def hook(kind, s, rows):
+                log(kind, s, rows)
+                if kind == "reset" and truth:
+                    first[0] += s.batch_size
+                if kind == "end":
+                    return
+                st, it, pr = s.state.cpu().numpy(), s.intruders.cpu().numpy(), s.primary.cpu().numpy()
+                for r in range(rows):
+                    truth.setdefault(first[0] + r, []).append(
+                        (float(st[r, S.time_s]), it[r].copy(), int(pr[r]), float(st[r, S.intr_x]),
+                         float(st[r, S.intr_y])))
+
+            rollout.run(sim, scen, mixed_policy, flyout=True, on_event=hook)
+        _cache["multi"] = (path, log.recorder, truth, scen)
+    return _cache["multi"]

@@ -374,16 +374,20 @@ def _intruder_columns(path, sid, info, segs, isegs):
         if not isinstance(tracks, list) or len(tracks) != k or not isinstance(prim, list) or len(prim) != n:
             raise LogError(f"{where}: intruder segment {m.get('segment')} does not hold {k} intruders and "
                            f"{n} samples (as its track segment)")
-        try:
-            for name in cols:
+        for name in cols:
+            try:
                 block = [[np.nan if v is None else v for v in tr[name]] for tr in tracks]
                 if any(len(b) != n for b in block):
                     raise ValueError(name)
                 cols[name].append(np.array(block, dtype=np.float64).T.reshape(n, k))
+            except (KeyError, TypeError, ValueError):
+                raise LogError(f"{where}: intruder segment {m.get('segment')}: field {name!r} is missing or not "
+                               f"{n} numbers per intruder") from None
+        try:
             primary.append(np.array(prim, dtype=np.int64))
-        except (KeyError, TypeError, ValueError) as e:
-            raise LogError(f"{where}: intruder segment {m.get('segment')}: field {e} is missing or not {n} "
-                           "numbers per intruder") from None
+        except (TypeError, ValueError):
+            raise LogError(f"{where}: intruder segment {m.get('segment')}: field 'primary' is not {n} "
+                           "intruder indices") from None
     out = {name: (np.concatenate(v) if v else np.zeros((0, k))) for name, v in cols.items()}
     for name in INTRUDER_BOOL_FIELDS:
         out[name] = out[name] != 0
