@@ -204,3 +204,51 @@ def test_chromium_renders_the_viewer_and_follows_the_slider(tmp_path_factory):
                 proc.wait(10)
         viewer.stop()
         shutil.rmtree(user_dir, ignore_errors=True)
+
+
+def _muted_orange(img):
+    """The other (non-primary) intruders' muted orange (scene.OTHER_INTR_RGB) in the 3-D canvas area."""
+    r, g, b = (img[:, :CANVAS_W, k].astype(int) for k in range(3))
+    return int(((np.abs(r - 214) < 25) & (np.abs(g - 171) < 25) & (np.abs(b - 122) < 25)).sum())
+
+
+def test_chromium_renders_every_intruder_of_a_multi_intruder_log(tmp_path_factory):
+    from tracklog_helpers import MULTI_K, multi_log
+    from viewer.app import Viewer
+    from viewer.log import read_log
+
+    os.makedirs(ARTIFACTS, exist_ok=True)
+    log = read_log(multi_log(tmp_path_factory)[0])
+    viewer = Viewer(log, port=0, initial_scenario=1)
+    user_dir = tempfile.mkdtemp(prefix="chromium-")
+    proc, cdp = None, None
+    try:
+        proc, dev_port = _start_chromium(user_dir, viewer.url)
+        cdp = CDP(_page_ws(dev_port, viewer.url))
+        cdp.call("Page.enable")
+        session = viewer.session()
+        session.g_time.value = session.g_time.max / 2
+        # the ownship, the primary intruder (orange) and the other intruders (muted orange) are drawn
+        _wait_for(cdp, lambda im: _blue(im) > 800 and _orange(im) > 300 and _muted_orange(im) > 300,
+                  "the ownship, the primary and the other intruders")
+        cdp.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
+        time.sleep(1.0)
+        png, _ = cdp.screenshot()
+        with open(os.path.join(ARTIFACTS, "viewer_browser_multi.png"), "wb") as f:
+            f.write(png)
+        text = cdp.evaluate("document.body.innerText") or ""
+        p = int(session.current.primary[np.searchsorted(session.current.t, session.g_time.value, side="right") - 1])
+        for want in (f"{MULTI_K} intruders", f"primary intruder {p}", "other intruders", "their protected zones"):
+            assert want in text, want
+    finally:
+        if cdp is not None:
+            cdp.close()
+        if proc is not None:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+        viewer.stop()
+        shutil.rmtree(user_dir, ignore_errors=True)
