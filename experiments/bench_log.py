@@ -8,6 +8,7 @@ written. With ``--checkpoint`` the policy is a trained DDQN (greedy), otherwise 
 
     uv run python experiments/bench_log.py                      # 200 and 500 scenarios
     uv run python experiments/bench_log.py --counts 500 --repeats 5 --checkpoint runs/x/checkpoints/last.pt
+    uv run python experiments/bench_log.py --counts 100 --intruders 4  # 'multi' scenarios: every intruder logged
 
 Prints a table, then one JSON line with the machine, backend, versions and the numbers.
 """
@@ -31,6 +32,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed repetitions of each variant (median)")
     ap.add_argument("--checkpoint", default=None, help="DDQN checkpoint (default: constant +30 deg offset)")
     ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--intruders", type=int, default=1, metavar="K",
+                    help="intruders per scenario (1: the 'paper' family; K > 1: the 'multi' family)")
     args = ap.parse_args(argv)
     counts = [int(c) for c in args.counts.split(",")]
 
@@ -49,8 +52,11 @@ def main(argv=None):
         policy = lambda s: torch.full((s.batch_size,), 75, dtype=torch.int64, device=s.device)  # noqa: E731
     rows, out = [], tempfile.mkdtemp(prefix="bench_log_")
     for n in counts:
-        scen = fe3lite.generate("paper", n, seed=args.seed, params={"side": "both"})
-        sim = fe3lite.Simulator(n)
+        if args.intruders == 1:
+            scen = fe3lite.generate("paper", n, seed=args.seed, params={"side": "both"})
+        else:
+            scen = fe3lite.generate("multi", n, seed=args.seed, params={"n_intruders": args.intruders})
+        sim = fe3lite.Simulator(n, fe3lite.SimConfig(n_intruders=args.intruders))
         path = os.path.join(out, f"log{n}.mcap")
 
         def plain():
@@ -84,7 +90,8 @@ def main(argv=None):
         print(f"{r['scenarios']:>9} {r['no_log_s']:>9.2f} {r['log_s']:>8.2f} {r['ratio']:>6.2f} {r['file_mb']:>8.2f} "
               f"{r['messages']:>9} {r['samples']:>9}")
     print(json.dumps({"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                      "load_avg_1m": os.getloadavg()[0], "backend": rt.backend, "versions": tracklog._versions(),
+                      "load_avg_1m": os.getloadavg()[0], "backend": rt.backend, "versions": fe3lite.runtime.versions(),
+                      "intruders": args.intruders,
                       "policy": "checkpoint" if args.checkpoint else "offset+30", "repeats": args.repeats,
                       "results": rows}))
     return 0
