@@ -10,8 +10,9 @@ Two kinds:
   as integers, and every primitive list of a ``SceneEntity`` (empty when unused).
 - fe3lite's own raw-number channels (``fe3lite.TrackSegment``: the samples of a stretch of
   flight as columns, one array per ``TrackSample`` field; ``fe3lite.ScenarioInfo``,
-  ``fe3lite.Event``, ``fe3lite.Outcome``). The sample's columns come from ``layout.STATE``
-  so that names, units and meanings are declared once.
+  ``fe3lite.Event``, ``fe3lite.Outcome``; with K > 1 intruders ``fe3lite.IntruderSegment``,
+  every intruder over a TrackSegment's samples). The sample's columns come from
+  ``layout.STATE`` and ``layout.INTRUDER`` so that names, units and meanings are declared once.
 
 ``SCHEMAS`` maps schema name -> schema dict; the writer registers these exact dicts in the
 file, and the tests validate every message against them with ``jsonschema``.
@@ -354,7 +355,8 @@ EVENT = _obj("fe3lite.Event", "Something that happened in one scenario", {
     "own_x": _num("ownship east, m"), "own_y": _num("ownship north, m"),
     "intr_x": _num("intruder east, m"), "intr_y": _num("intruder north, m"),
     "time_to_conflict_s": _num("time to conflict at the event, s"),
-})
+    "primary": _int("K > 1 only: the primary intruder, whose position intr_x / intr_y are", 0),
+}, required=("timestamp", "scenario", "event", "time_s", "own_x", "own_y", "intr_x", "intr_y", "time_to_conflict_s"))
 
 _outcome_props = {
     "timestamp": _time("Log time at which the outcome was recorded"),

@@ -551,7 +551,7 @@ class TrackLogger:
             ph = fl[r, F.phase]
             names = ["connected"] if ph == Phase.CONNECTED else ["no_conflict"] if ph == Phase.NO_CONFLICT else []
             names += [name for name, col in _EVENT_FLAGS if fl[r, col]]
-            self._events(r, st[r], names)
+            self._events(r, st[r], names, None if pr is None else pr[r])
 
     def _scenario_info(self, r, s, it=None):
         """ScenarioInfo of row r (state row s; with K > 1 intruders, it: its intruder rows, and the
@@ -663,9 +663,12 @@ class TrackLogger:
         edges = (fl[:, _EDGE_IDX] != 0) & (self._prev_flags[:, _EDGE_IDX] == 0) & moved[:, None]
         self._prev_flags = np.where(moved[:, None], fl, self._prev_flags)
         for r in np.flatnonzero(edges.any(axis=1)):
-            self._events(r, st[r], [_EVENT_FLAGS[j][0] for j in np.flatnonzero(edges[r])])
+            self._events(r, st[r], [_EVENT_FLAGS[j][0] for j in np.flatnonzero(edges[r])],
+                         None if pr is None else pr[r])
 
-    def _events(self, r, s, names):
+    def _events(self, r, s, names, primary=None):
+        """Event messages of row r (state row s); with K > 1, primary: the intruder whose
+        position the event's intr_x / intr_y are."""
         if not names:
             return
         sid = int(self._ids[r])
@@ -676,6 +679,8 @@ class TrackLogger:
                   "own_x": _num(s[S.own_x]), "own_y": _num(s[S.own_y]), "intr_x": _num(s[S.intr_x]),
                   "intr_y": _num(s[S.intr_y]),
                   "time_to_conflict_s": _num(0.0 if name == "nmac" else s[S.time_to_conflict_s])}
+            if primary is not None:
+                ev["primary"] = int(primary)
             self._write(f"/scenarios/{sid:04d}/events", "fe3lite.Event", ns, ev)
             if self.scene and name in _MARKED_EVENTS:
                 self._markers[r].append((name, float(s[S.own_x]), float(s[S.own_y]), float(s[S.own_alt])))

@@ -125,6 +125,8 @@ def test_multi_log_messages_conform_and_foxglove_gets_every_intruder(mrun):
             data = json.loads(msg.data)
             validators[schema.name].validate(data)
             seen[schema.name] = seen.get(schema.name, 0) + 1
+            if schema.name == "fe3lite.Event":
+                assert 0 <= data["primary"] < MULTI_K
             if channel.topic == "/scenarios/0001/tf":
                 frames |= {x["child_frame_id"] for x in data["transforms"]}
                 tfs.append(data)
