@@ -225,6 +225,7 @@ def tables_markdown() -> str:
         f"#### `flags`: int32, (B, {len(FLAGS)})\n\n" + FLAGS.markdown(),
         "#### Phases (`flags[:, phase]`, `layout.Phase`)\n\n" + phase_markdown(),
         f"#### `obs`: float32, (B, {OBS_DIM}), each scaled to [-1, 1] by its bound and clipped\n\n" + obs_markdown(),
+        _multi_tables_markdown(),
     ])
 
 
@@ -283,6 +284,20 @@ def scenario_layout(n_intruders: int) -> Layout:
     extra = [Column(f"intr{j}_{c.name}", c.unit, f"intruder {j}: {c.doc.removeprefix('intruder ')}")
              for j in range(1, n_intruders) for c in INTRUDER_SCENARIO.columns]
     return Layout(list(SCENARIO.columns) + extra)
+
+
+def _multi_tables_markdown() -> str:
+    lines = ["| # | name | unit | bound | meaning |", "|---|---|---|---|---|"]
+    for i, c in enumerate(OBS_NEIGHBOUR.columns):
+        lines.append(f"| {OBS_DIM} + 8 s + {i} | `{c.name}` | {c.unit} | "
+                     f"{'[0, 1]' if not NEIGHBOUR_BOUND_OF[i] else 'as `' + NEIGHBOUR_BOUND_OF[i] + '`'} | {c.doc} |")
+    return "\n\n".join([
+        f"#### `intruders` (multi-intruder simulator): float32, (B, K, {len(INTRUDER)})\n\nThe first "
+        f"{len(INTRUDER_SCENARIO)} columns are the intruder's scenario columns, copied in at reset.\n\n"
+        + INTRUDER.markdown(),
+        "#### `obs` of the multi-intruder simulator: (B, 10 + 8 k), neighbour block s = 0..k-1 after the 10 "
+        "features above\n\n" + "\n".join(lines),
+    ])
 
 
 def n_intruders_of(columns: int) -> int:

@@ -543,6 +543,9 @@ class ReferenceSim:
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid: must be an int >= 1")
         self.config = config if config is not None else SimConfig()
+        if self.config.multi:
+            raise ValueError(f"config: SimConfig.n_intruders={self.config.n_intruders}: the NumPy twin models "
+                             "pairwise scenarios only (n_intruders=1, obs_intruders=0)")
         self.batch_size = batch_size
         self.params = pack(self.config)
         self.n_actions = self.config.n_actions

@@ -376,3 +376,14 @@ def test_a_bad_intruder_column_is_named():
 def test_scenario_layout_names_every_column_once():
     lay = scenario_layout(16)
     assert len(lay) == 16 + 6 * 15 and len(set(lay.names)) == len(lay)
+
+
+def test_the_pairwise_only_modes_refuse_a_multi_intruder_config():
+    from fe3lite.ipc import RemoteSim
+    from fe3lite.reference import ReferenceSim
+
+    cfg = SimConfig(n_intruders=2)
+    with pytest.raises(ValueError, match="process-separated mode serves pairwise scenarios only"):
+        RemoteSim(2, cfg)
+    with pytest.raises(ValueError, match="NumPy twin models pairwise scenarios only"):
+        ReferenceSim(2, cfg)

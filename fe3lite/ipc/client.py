@@ -226,6 +226,10 @@ class RemoteSim:
         self.config = config if config is not None else SimConfig()
         if not isinstance(self.config, SimConfig):
             raise TypeError(f"config: expected a SimConfig, got {type(self.config).__name__}")
+        if self.config.multi:
+            raise ValueError(f"config: SimConfig.n_intruders={self.config.n_intruders}, obs_intruders="
+                             f"{self.config.obs_intruders}: the process-separated mode serves pairwise scenarios only "
+                             "(n_intruders=1, obs_intruders=0); use the in-process simulator")
         for name, v in (("timeout_s", timeout_s), ("reply_timeout_s", reply_timeout_s),
                         ("start_timeout_s", start_timeout_s)):
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:

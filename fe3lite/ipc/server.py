@@ -262,6 +262,9 @@ class Server:
             config = from_dict(SimConfig, json.loads(config_text))
         except (ValueError, TypeError, ConfigError) as e:
             raise _Refuse(f"config: {e}") from None
+        if config.multi:
+            raise _Refuse(f"config: SimConfig.n_intruders={config.n_intruders}, obs_intruders={config.obs_intruders}: "
+                          "the process-separated mode serves pairwise scenarios only (n_intruders=1, obs_intruders=0)")
         table = P.buffer_table(batch_size)
         theirs = P.parse_layout(fields, "HELLO")
         ours = P.parse_layout(P.layout_fields(table), "server")
