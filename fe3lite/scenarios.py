@@ -124,20 +124,27 @@ def _ground_speed(airspeed, course_u, wind):
     return airspeed * np.sqrt(1.0 - s * s) + np.sum(wind * course_u, axis=-1)
 
 
+def _drawer(seed, index):
+    """draw(k, (low, high)): the k-th uniform draw of each scenario index, scaled to [low, high)."""
+    def draw(k, lohi):
+        lo, hi = lohi
+        return lo + (hi - lo) * uniform(seed, index, k)
+    return draw
+
+
+def _side(mode: str, u: np.ndarray) -> np.ndarray:
+    """+1 (from the right) / -1 (from the left) per scenario; 'both' picks each with prob. 1/2 from u."""
+    return {"right": np.ones(len(u)), "left": -np.ones(len(u)), "both": np.where(u < 0.5, 1.0, -1.0)}[mode]
+
+
 def generate_paper(count: int, seed: int = 0, params: PaperParams | None = None, first_index: int = 0):
     """Generate scenarios first_index .. first_index+count-1 of the 'paper' family."""
     params = params or PaperParams()
     _check_count_seed(count, seed, first_index)
     j = np.arange(first_index, first_index + count, dtype=np.uint64)
-
-    def draw(k, lohi):
-        lo, hi = lohi
-        return lo + (hi - lo) * uniform(seed, j, k)
-
+    draw = _drawer(seed, j)
     dpsi = draw(0, params.relative_heading_deg)
-    side_u = uniform(seed, j, 1)
-    side = {"right": np.ones(count), "left": -np.ones(count),
-            "both": np.where(side_u < 0.5, 1.0, -1.0)}[params.side]
+    side = _side(params.side, uniform(seed, j, 1))
     offset = draw(2, params.crossing_time_offset_s)
     va_o = draw(3, params.own_speed_m_s)
     va_i = draw(4, params.intruder_speed_m_s)
@@ -252,15 +259,9 @@ def generate_multi(count: int, seed: int = 0, params: MultiParams | None = None,
     cols = [t0]
     for j in range(1, params.n_intruders):
         sj = _intruder_seed(seed, j)
-
-        def draw(k, lohi):
-            lo, hi = lohi
-            return lo + (hi - lo) * uniform(sj, j_idx, k)
-
+        draw = _drawer(sj, j_idx)
         dpsi = draw(0, pp.relative_heading_deg)
-        side_u = uniform(sj, j_idx, 1)
-        side = {"right": np.ones(count), "left": -np.ones(count),
-                "both": np.where(side_u < 0.5, 1.0, -1.0)}[params.intruder_side]
+        side = _side(params.intruder_side, uniform(sj, j_idx, 1))
         along = draw(2, params.crossing_distance_m)
         offset = draw(3, params.time_offset_s)
         va_i = draw(4, pp.intruder_speed_m_s)
