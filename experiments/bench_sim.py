@@ -95,6 +95,34 @@ def bench_kernels(batch, steps, repeats, stagger, seed, backend):
             "connected_fraction": float(sim.connected.float().mean())}
 
 
+def bench_intruders(k, batch, steps, repeats, stagger, seed, backend):
+    """The multi-intruder simulator (K intruders per scenario, the ``multi`` family) on the same
+    work: steps with random actions + masked auto-reset. Reports decisions/s and pair-steps/s
+    (decisions x K: ownship-intruder pairs advanced and checked per second)."""
+    cfg = fe3lite.SimConfig(n_intruders=k)
+    sim = fe3lite.sim.MultiSimulator(batch, cfg)
+    src = fe3lite.generate("multi", batch, seed=seed, params={"n_intruders": k}).tensor(sim.device)
+    g = torch.Generator(device=sim.device).manual_seed(seed)
+    actions = [torch.randint(0, sim.n_actions, (batch,), generator=g, device=sim.device) for _ in range(16)]
+    staggered_start(sim, src, actions, stagger)
+    rates, cpu_ns = [], []
+    for _ in range(repeats):
+        d0 = decisions(sim.flags)
+        sync(backend)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for j in range(steps):
+            sim.step(actions[j % len(actions)], check=False)
+            sim.reset(src, sim.flags[:, F.phase] != Phase.CONNECTED, check=False)
+        sync(backend)
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = decisions(sim.flags) - d0
+        rates.append(n / dt)
+        cpu_ns.append(1e9 * cpu / n)
+    rate = statistics.median(rates)
+    return {"intruders": k, "batch": batch, "decisions_per_s_median": rate, "pair_steps_per_s_median": rate * k,
+            "decisions_per_s": [round(r) for r in rates], "cpu_ns_per_decision_median": statistics.median(cpu_ns)}
+
+
 def bench_twin(rows, steps, stagger, seed):
     twin = ReferenceSim(rows)
     table = fe3lite.generate("paper", rows, seed=seed).table
@@ -121,10 +149,19 @@ def main():
                     help="warm-up steps over which the rows' first episodes start (episode ages spread)")
     ap.add_argument("--twin-rows", type=int, default=8, help="rows of the NumPy twin baseline")
     ap.add_argument("--twin-steps", type=int, default=40, help="decision steps of the NumPy twin baseline")
+    ap.add_argument("--intruders", default="1,4,16",
+                    help="comma-separated K for the multi-intruder simulator (K=1 runs its kernels on pairwise work)")
+    ap.add_argument("--intruder-batch", type=int, default=65536, help="batch size of the multi-intruder runs")
     ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s]
+    try:
+        ks = [int(k) for k in args.intruders.split(",") if k]
+    except ValueError:
+        ap.error(f"--intruders={args.intruders!r}: must list ints in 1..{fe3lite.layout.MAX_INTRUDERS}")
+    if any(not 1 <= k <= fe3lite.layout.MAX_INTRUDERS for k in ks) or args.intruder_batch < 1:
+        ap.error(f"--intruders must list ints in 1..{fe3lite.layout.MAX_INTRUDERS}; --intruder-batch must be >= 1")
     if not sizes or min(sizes) < 1 or args.repeats < 1 or args.steps < 1 or args.twin_steps < 1 or args.stagger < 1:
         ap.error("--sizes must list positive ints; --repeats, --steps and --twin-steps, --stagger must be >= 1")
     rt = fe3lite.runtime.init(args.arch)
@@ -149,6 +186,21 @@ def main():
               f"{lo / 1e6:>7.2f} .. {hi / 1e6:>6.2f} M | {r['ms_per_step_median']:>8.3f} | "
               f"{r['cpu_ns_per_decision_median']:>15.0f} | {r['ratio_vs_twin']:>13.0f} | "
               f"{r['cpu_ratio_vs_twin']:>12.0f} |")
+    multi = [bench_intruders(k, args.intruder_batch, args.steps, args.repeats, args.stagger, args.seed, rt.backend)
+             for k in ks]
+    if multi:
+        pairwise = {r["batch"]: r for r in results}.get(args.intruder_batch)
+        print(f"multi-intruder simulator, B = {args.intruder_batch}, the 'multi' family, steps + masked auto-reset:")
+        print(f"| {'K':>3} | {'decisions/s, median':>19} | {'pair-steps/s':>12} | {'CPU ns/decision':>15} | "
+              f"{'x pairwise':>10} |")
+        print(f"|{'-' * 5}|{'-' * 21}|{'-' * 14}|{'-' * 17}|{'-' * 12}|")
+        for r in multi:
+            ratio = "" if pairwise is None else f"{r['decisions_per_s_median'] / pairwise['decisions_per_s_median']:.2f}"
+            print(f"| {r['intruders']:>3} | {r['decisions_per_s_median'] / 1e6:>17.2f} M | "
+                  f"{r['pair_steps_per_s_median'] / 1e6:>10.2f} M | {r['cpu_ns_per_decision_median']:>15.0f} | "
+                  f"{ratio:>10} |")
+        print("x pairwise: the decision rate over the pairwise simulator's at the same B in this run (K = 1 "
+              "there is the pairwise work through the multi-intruder kernels; K > 1 is more work per decision)")
     print(f"NumPy twin (float64, {twin['rows']} rows x {twin['steps']} steps, {twin['decisions']} decisions): "
           f"{twin['decisions_per_s']:.0f} decisions/s, {twin['cpu_ns_per_decision'] / 1e3:.0f} CPU us/decision")
     if rt.backend == "cpu":
@@ -160,7 +212,7 @@ def main():
         "cpu_threads": rt.cpu_threads, "versions": fe3lite.runtime.versions(),
         "settings": {"repeats": args.repeats, "steps": args.steps, "decision_dt_s": cfg.decision_dt_s,
                      "n_substeps": cfg.n_substeps, "seed": args.seed},
-        "results": results, "twin": twin,
+        "results": results, "intruders": multi, "twin": twin,
     }
     print(json.dumps(record))
 
