@@ -44,7 +44,8 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     stack = {"taichi": "1.7.4", "stub": "yes"}
     monkeypatch.setattr(script.fe3lite.runtime, "versions", lambda: stack)
     monkeypatch.setattr("sys.argv", ["bench_sim.py", "--sizes", "8,16", "--repeats", "2", "--steps", "2",
-                                     "--stagger", "3", "--twin-rows", "2", "--twin-steps", "2"])
+                                     "--stagger", "3", "--twin-rows", "2", "--twin-steps", "2",
+                                     "--intruders", "1,3", "--intruder-batch", "16"])
     script.main()
     lines = capsys.readouterr().out.strip().splitlines()
     record = json.loads(lines[-1])
@@ -53,6 +54,9 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     for r in record["results"]:
         assert r["decisions_per_s_median"] > 0 and len(r["decisions_per_s"]) == 2
     assert record["twin"]["decisions"] > 0 and any(line.startswith("|       8 |") for line in lines)
+    assert [(r["intruders"], r["batch"]) for r in record["intruders"]] == [(1, 16), (3, 16)]
+    assert all(r["pair_steps_per_s_median"] == r["intruders"] * r["decisions_per_s_median"] > 0
+               for r in record["intruders"])
 
 
 # ------------------------------------------------------------------ docs/spec.md ------
