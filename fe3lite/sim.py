@@ -170,11 +170,7 @@ class Simulator:
         calling this: their reset overwrites it.
         check: validate the rows being loaded (costs a host round-trip).
         """
-        src = self.scenario_tensor(scenarios)
-        check_tensor("scenarios", src, dtype=torch.float32, shape=(self.batch_size, len(SCENARIO)),
-                     device=self.device)
-        if check:
-            validate_table(src[~self.connected].detach().cpu().double().numpy())
+        src = self._checked_source(scenarios, ~self.connected if check else None, check)
         runtime.launch(K.reset_unconnected_kernel, self.params, self.state, self.flags, self.obs, src,
                        device=self.device)
         return self.obs
@@ -266,6 +262,11 @@ class MultiSimulator(Simulator):
         runtime.launch(MK.reset_multi_kernel, self.params, self.state, self.flags, self.obs, self.intruders,
                        self.primary, self._mask(mask), src, device=self.device)
         return self.obs
+
+    def auto_reset(self, scenarios, *, check: bool = True):
+        """``reset(scenarios, ~self.connected)`` (the mask as a tensor: the multi-intruder reset
+        kernel takes one)."""
+        return self.reset(scenarios, ~self.connected, check=check)
 
     def step(self, action: torch.Tensor, *, check: bool = True):
         self._check_action(action, check)

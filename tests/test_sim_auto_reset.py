@@ -89,3 +89,21 @@ def test_first_detection_time_matches_a_detection_at_every_step(params):
     assert connected.any()
     np.testing.assert_array_equal(sim.state[connected, S.connect_time_s].numpy(),
                                   twin.state[connected, S.connect_time_s].astype(np.float32))
+
+
+def test_multi_intruder_auto_reset_is_its_masked_reset():
+    b, k = 24, 3
+    cfg = fe3lite.SimConfig(n_intruders=k)
+    src = fe3lite.generate("multi", b, seed=6, params={"n_intruders": k})
+    masked, auto = fe3lite.Simulator(b, cfg), fe3lite.Simulator(b, cfg)
+    masked.reset(src)
+    auto.reset(src)
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        action = torch.from_numpy(rng.integers(0, cfg.n_actions, b))
+        masked.step(action)
+        auto.step(action)
+        masked.reset(src, ~masked.connected)
+        auto.auto_reset(src)
+    for name, t in masked.buffers().items():
+        assert torch.equal(bits(t), bits(auto.buffers()[name])), name
