@@ -392,6 +392,9 @@ class RemoteSim:
     truncated = Simulator.truncated
     reward = Simulator.reward
     scenario_tensor = Simulator.scenario_tensor
+    n_intruders = Simulator.n_intruders
+    buffers = Simulator.buffers
+    copy_rows = Simulator.copy_rows
     snapshot = Simulator.snapshot
     load_snapshot = Simulator.load_snapshot
 
