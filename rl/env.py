@@ -6,7 +6,7 @@ with the same interface). One ``step`` is one kernel launch for all rows.
 
 | key | shape | meaning |
 |---|---|---|
-| ``observation`` | (B, 10) float32 | Table-2 features in [-1, 1] (``fe3lite.layout.OBS``) |
+| ``observation`` | (B, ``config.obs_dim``) float32 | in [-1, 1]: the Table-2 features of the most urgent intruder (``fe3lite.layout.OBS``), then ``obs_intruders`` blocks of ``layout.OBS_NEIGHBOUR`` (10 features for pairwise scenarios) |
 | ``action`` | (B,) int64 | heading offset index 0..90 (offset = index - 45 deg) |
 | ``reward`` | (B, 1) float32 | docs/spec.md §4.4, computed in the step kernel from ``SimConfig.reward`` |
 | ``terminated`` | (B, 1) bool | resolved (clear line of sight) or NMAC |
@@ -22,6 +22,10 @@ rows as they reset, forever. ``schedule="epoch"`` runs each scenario of the tabl
 them before the replay buffer. Scenarios whose conflict is never detected are counted in
 ``never_detected`` and never trained on.
 
+Scenario tables have ``sim.config.scenario_columns`` columns (16 + 6 per further intruder,
+``fe3lite.layout.scenario_layout``): a table, or ``ScenarioSet``, for another number of intruders
+than the simulator's ``SimConfig.n_intruders`` is refused.
+
 The simulator buffers are used by the kernels in place; the env hands TorchRL a copy of the
 per-step outputs (obs, reward, flags: a few floats per row), so that TensorDicts kept by the
 caller never change under it.
@@ -33,8 +37,8 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from fe3lite.layout import OBS_DIM, F, Phase, S
-from fe3lite.scenarios import ScenarioSet, validate_table
+from fe3lite.layout import F, Phase, S
+from fe3lite.scenarios import ScenarioError, ScenarioSet, validate_table
 
 from .schedule import Schedule
 
@@ -57,14 +61,8 @@ class Fe3liteEnv(EnvBase):
         self.sim = sim
         self.schedule = schedule
         self.validate_actions = validate_actions
-        if isinstance(scenarios, ScenarioSet):
-            table = scenarios.tensor(sim.device)
-        else:
-            if not isinstance(scenarios, torch.Tensor):
-                raise TypeError(f"scenarios: expected a ScenarioSet or a (N, 16) tensor, got {type(scenarios).__name__}")
-            validate_table(scenarios.detach().cpu().double().numpy(), "scenarios")
-            table = scenarios.to(device=sim.device, dtype=torch.float32).contiguous()
-        self.table = table
+        self.table = self._scenario_table(scenarios, sim)
+        table = self.table
         self.n_scenarios = table.shape[0]
         self.scenario_index = torch.full((b,), -1, dtype=torch.int64, device=self.device)
         # rows reset take the next scenarios in row order (epoch: each scenario once)
@@ -75,11 +73,29 @@ class Fe3liteEnv(EnvBase):
         self.results.update({k: torch.zeros(n + 1, dtype=torch.int64, device=self.device) for k in _RESULT_FLAGS})
         self._make_specs()
 
+    @staticmethod
+    def _scenario_table(scenarios, sim) -> torch.Tensor:
+        """The (N, config.scenario_columns) float32 table on the simulator's device; refuses a table
+        for another number of intruders than the simulator's, naming both."""
+        k = sim.config.n_intruders
+        cols = sim.config.scenario_columns
+        if isinstance(scenarios, ScenarioSet):
+            if scenarios.n_intruders != k:
+                raise ScenarioError(f"scenarios: the ScenarioSet has {scenarios.n_intruders} intruder(s) per scenario "
+                                    f"({scenarios.table.shape[1]} columns), the simulator SimConfig.n_intruders={k} "
+                                    f"({cols} columns)")
+            return scenarios.tensor(sim.device)
+        if not isinstance(scenarios, torch.Tensor):
+            raise TypeError(f"scenarios: expected a ScenarioSet or a (N, {cols}) tensor, got {type(scenarios).__name__}")
+        validate_table(scenarios.detach().cpu().double().numpy(), "scenarios", n_intruders=k)
+        return scenarios.to(device=sim.device, dtype=torch.float32).contiguous()
+
     def _make_specs(self):
         b = self.batch_size
-        lo = torch.tensor([-1.0] * OBS_DIM)
+        d = self.sim.config.obs_dim
+        lo = torch.tensor([-1.0] * d)
         self.observation_spec = Composite(
-            observation=Bounded(low=lo.expand(*b, OBS_DIM), high=(-lo).expand(*b, OBS_DIM), shape=(*b, OBS_DIM),
+            observation=Bounded(low=lo.expand(*b, d), high=(-lo).expand(*b, d), shape=(*b, d),
                                 dtype=torch.float32, device=self.device),
             valid=Categorical(2, shape=b, dtype=torch.bool, device=self.device),
             scenario=Unbounded(shape=b, dtype=torch.int64, device=self.device),
