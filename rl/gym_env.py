@@ -10,7 +10,7 @@ observations), so what a caller keeps is never overwritten by a later step.
 
 | item | value |
 |---|---|
-| observation | ``Box(-1, 1, (10,), float32)``, the Table-2 observation of ``fe3lite.layout.OBS`` (docs/spec.md §4.1), each column scaled by its bound; ``obs_to_si`` undoes the scaling |
+| observation | ``Box(-1, 1, (config.obs_dim,), float32)``: the Table-2 observation of ``fe3lite.layout.OBS`` (docs/spec.md §4.1) of the most urgent intruder, then ``config.obs_intruders`` blocks of ``layout.OBS_NEIGHBOUR`` (docs/spec.md §7); 10 features for pairwise scenarios; each column scaled by its bound; ``obs_to_si`` undoes the scaling |
 | action | ``Discrete(SimConfig.n_actions)`` (91): index k is the heading offset (k - 45) deg from the original route (docs/spec.md §4.2); mirrored for left encounters inside the simulator |
 | reward | computed by the step kernel from ``SimConfig.reward`` (docs/rewards.md; default ``energy``: minus the step's whole-flight energy change per 100 J, -50 for an NMAC) |
 | terminated | resolved (clear line of sight to the destination) or NMAC |
@@ -20,7 +20,8 @@ observations), so what a caller keeps is never overwritten by a later step.
 Scenario streams (deterministic for a seed; an ``rl.schedule.Schedule`` with
 ``assign="strided"``, the same scheduler as ``rl.env``):
 
-- generated (default): the ``"paper"`` generator with ``params``. ``Fe3liteGymEnv`` seeded with s
+- generated (default): the ``"paper"`` generator with ``params`` (``generator="multi"``: K
+  intruders per scenario, ``params["n_intruders"]`` = ``config.n_intruders``). ``Fe3liteGymEnv`` seeded with s
   plays scenario k of ``fe3lite.generate("paper", ..., seed=s)`` in its k-th episode;
   sub-environment i of ``Fe3liteVectorEnv`` seeded with s plays scenario ``k * num_envs + i``
   in its k-th episode. ``reset()`` without a seed continues the stream; the very first
@@ -45,15 +46,13 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from fe3lite import OBS, OBS_DIM, SCENARIO, PaperParams, Phase, ScenarioSet, SimConfig, Simulator, generate
-from fe3lite.gym_ids import ENV_ID  # registered with Gymnasium on ``import fe3lite``
-from fe3lite.layout import FLAGS, STATE
-from fe3lite.scenarios import GENERATORS
+from fe3lite import OBS, OBS_DIM, PaperParams, Phase, ScenarioSet, SimConfig, Simulator, generate
+from fe3lite.gym_ids import ENV_ID, MULTI_ENV_ID  # registered with Gymnasium on ``import fe3lite``
+from fe3lite.layout import FLAGS, NEIGHBOUR_BOUND_OF, OBS_NEIGHBOUR, STATE
+from fe3lite.scenarios import GENERATORS, MultiParams
 
 from .schedule import Schedule
 
-_OBS_LOW = np.array([c.low for c in OBS.columns], dtype=np.float64)
-_OBS_HIGH = np.array([c.high for c in OBS.columns], dtype=np.float64)
 
 # info keys of a step: name -> (buffer, column). Values of the simulator after the step.
 STEP_INFO = {
@@ -80,27 +79,48 @@ RESET_INFO = {
 _OPTIONS = ("index",)
 
 
-def obs_to_si(obs) -> np.ndarray:
-    """Undo the [-1, 1] scaling of observations (..., 10): SI values in the units of
-    ``fe3lite.layout.OBS`` (s, m, m/s). Clipped values stay at their bound."""
+def obs_bounds(config: SimConfig | None = None, obs_dim: int | None = None):
+    """(low, high) float64 arrays of every observation column of ``config`` (default
+    ``SimConfig()``): the ``layout.OBS`` columns with ``config.obs_bounds`` applied, then one
+    ``layout.OBS_NEIGHBOUR`` block per observed neighbour; ``obs_dim`` (default
+    ``config.obs_dim``) sets the number of blocks."""
+    config = config or SimConfig()
+    obs_dim = config.obs_dim if obs_dim is None else obs_dim
+    own = config.observation_bounds()
+    by_name = dict(zip(OBS.names, own))
+    block = [(0.0, 1.0) if not name else by_name[name] for name in NEIGHBOUR_BOUND_OF]
+    bounds = own + block * ((obs_dim - OBS_DIM) // len(OBS_NEIGHBOUR))
+    return np.array([b[0] for b in bounds], dtype=np.float64), np.array([b[1] for b in bounds], dtype=np.float64)
+
+
+def obs_to_si(obs, config: SimConfig | None = None) -> np.ndarray:
+    """Undo the [-1, 1] scaling of observations (..., 10 + 8 k): SI values in the units of
+    ``fe3lite.layout.OBS`` and ``layout.OBS_NEIGHBOUR`` (s, m, m/s), with the bounds of
+    ``config`` (default ``SimConfig()``; given, the width must be ``config.obs_dim``). Clipped
+    values stay at their bound."""
     obs = np.asarray(obs, dtype=np.float64)
-    if obs.shape[-1:] != (OBS_DIM,):
-        raise ValueError(f"obs: shape is {obs.shape}, expected (..., {OBS_DIM})")
-    return _OBS_LOW + (obs + 1.0) * 0.5 * (_OBS_HIGH - _OBS_LOW)
+    d = obs.shape[-1] if obs.ndim else 0
+    nb = len(OBS_NEIGHBOUR)
+    want = f"{config.obs_dim} (SimConfig.obs_intruders={config.obs_intruders})" if config else f"{OBS_DIM} + {nb} k"
+    if d < OBS_DIM or (d - OBS_DIM) % nb or (config is not None and d != config.obs_dim):
+        raise ValueError(f"obs: shape is {obs.shape}, expected (..., {want})")
+    lo, hi = obs_bounds(config, d)
+    return lo + (obs + 1.0) * 0.5 * (hi - lo)
 
 
 def register():
-    """Register ``ENV_ID`` with Gymnasium (idempotent; ``import fe3lite`` already does it), so
-    that ``gymnasium.make(ENV_ID, ...)`` builds ``Fe3liteGymEnv`` and ``gymnasium.make_vec(ENV_ID,
-    num_envs=N, vectorization_mode="vector_entry_point", ...)`` builds ``Fe3liteVectorEnv``."""
+    """Register ``ENV_ID`` and ``MULTI_ENV_ID`` with Gymnasium (idempotent; ``import fe3lite``
+    already does it), so that ``gymnasium.make(ENV_ID, ...)`` builds ``Fe3liteGymEnv`` and
+    ``gymnasium.make_vec(ENV_ID, num_envs=N, vectorization_mode="vector_entry_point", ...)``
+    builds ``Fe3liteVectorEnv``."""
     from fe3lite import gym_ids
 
     gym_ids.register()
     return ENV_ID
 
 
-def _observation_space():
-    return spaces.Box(low=-1.0, high=1.0, shape=(OBS_DIM,), dtype=np.float32)
+def _observation_space(config: SimConfig):
+    return spaces.Box(low=-1.0, high=1.0, shape=(config.obs_dim,), dtype=np.float32)
 
 
 def _is_int(x):
@@ -116,15 +136,44 @@ def _check_seed(seed):
         raise ValueError(f"seed={seed!r} is invalid: must be None or an int in [0, 2**63)")
 
 
+def _params_dict(generator, params):
+    """Generator params as a dict (a PaperParams / MultiParams instance, a dict or None)."""
+    if generator not in GENERATORS:
+        raise ValueError(f"generator={generator!r} is unknown; available: {sorted(GENERATORS)}")
+    if isinstance(params, (PaperParams, MultiParams)):
+        params = params.to_dict()
+    if params is not None and not isinstance(params, dict):
+        raise TypeError(f"params: expected a dict of {generator!r} generator fields, a "
+                        f"{GENERATORS[generator][1].__name__} or None, got {type(params).__name__}")
+    return dict(params or {})
+
+
+def _resolve_config(scenarios, config, params, generator) -> SimConfig:
+    """The SimConfig to build: ``config``, or ``SimConfig()`` with the scenarios' number of
+    intruders (a fixed set's, or ``params["n_intruders"]`` of the multi generator)."""
+    if config is not None:
+        if not isinstance(config, SimConfig):
+            raise TypeError(f"config: expected a fe3lite.SimConfig or None, got {type(config).__name__}")
+        return config
+    if isinstance(scenarios, ScenarioSet):
+        return SimConfig(n_intruders=scenarios.n_intruders)
+    if scenarios is None and generator == "multi":
+        return SimConfig(n_intruders=MultiParams.from_dict(_params_dict(generator, params)).n_intruders)
+    return SimConfig()
+
+
 class _ScenarioSource:
     """Scenario rows by (seed, index): a fixed ScenarioSet (index modulo its size, seed ignored)
-    or a generator (``generate(generator, ..., seed, params)`` row ``index``, made in blocks)."""
+    or a generator (``generate(generator, ..., seed, params)`` row ``index``, made in blocks).
+    Every row has the simulator's ``config.n_intruders`` intruders."""
 
     BLOCK = 1024
     CACHE_BLOCKS = 32
 
-    def __init__(self, scenarios, generator, params, device):
+    def __init__(self, scenarios, generator, params, device, config):
         self.device = device
+        self.columns = config.scenario_columns
+        k = config.n_intruders
         if scenarios is not None:
             if not isinstance(scenarios, ScenarioSet):
                 raise TypeError(f"scenarios: expected a fe3lite.ScenarioSet or None (generate on the fly), "
@@ -132,22 +181,29 @@ class _ScenarioSource:
             if params is not None:
                 raise ValueError("params: only used to generate scenarios; pass params=None with a fixed "
                                  "ScenarioSet (its parameters are in scenarios.params)")
+            if scenarios.n_intruders != k:
+                raise ValueError(f"scenarios: the ScenarioSet has {scenarios.n_intruders} intruder(s) per scenario, "
+                                 f"config.n_intruders={k}: build the config with SimConfig(n_intruders="
+                                 f"{scenarios.n_intruders}, ...) or pass config=None")
             self.fixed = scenarios
             self.size = len(scenarios)
             self.table = scenarios.tensor(device)
             self.labels = scenarios.labels
             self.generator, self.params = scenarios.generator, scenarios.params
         else:
-            if generator not in GENERATORS:
-                raise ValueError(f"generator={generator!r} is unknown; available: {sorted(GENERATORS)}")
-            if isinstance(params, PaperParams):
-                params = params.to_dict()
-            if params is not None and not isinstance(params, dict):
-                raise TypeError(f"params: expected a dict of {generator!r} generator fields, a PaperParams or "
-                                f"None, got {type(params).__name__}")
+            params = _params_dict(generator, params)
+            if generator == "multi":
+                params.setdefault("n_intruders", k)
+                if params["n_intruders"] != k:
+                    raise ValueError(f"params.n_intruders={params['n_intruders']!r} does not match config.n_intruders"
+                                     f"={k}: build the config with SimConfig(n_intruders={params['n_intruders']!r}, "
+                                     f"...), or leave params.n_intruders out")
+            elif k != 1:
+                raise ValueError(f"generator={generator!r} makes pairwise scenarios, config.n_intruders={k}: use "
+                                 f"generator='multi' (params.n_intruders={k}) or a ScenarioSet of {k} intruders")
             self.fixed = None
             self.size = None
-            self.generator, self.params = generator, dict(params or {})
+            self.generator, self.params = generator, params
             generate(generator, 1, 0, self.params)        # refuse bad params now, naming the field
             self._cache = OrderedDict()
 
@@ -165,12 +221,12 @@ class _ScenarioSource:
         return hit
 
     def rows(self, seeds, indices):
-        """(table (k, 16) float32 on the device, labels {name: (k,) float64}, scenario index (k,))."""
+        """(table (k, columns) float32 on the device, labels {name: (k,) float64}, scenario index (k,))."""
         if self.fixed is not None:
             idx = indices % self.size
             sel = torch.from_numpy(idx).to(self.device)
             return self.table[sel], {k: v[idx] for k, v in self.labels.items()}, idx
-        table = torch.empty(len(indices), len(SCENARIO), dtype=torch.float32, device=self.device)
+        table = torch.empty(len(indices), self.columns, dtype=torch.float32, device=self.device)
         labels = {k: np.empty(len(indices)) for k in ("relative_heading_deg", "side", "crossing_time_offset_s")}
         keys, which = np.unique(np.stack([seeds, indices // self.BLOCK], axis=1), axis=0, return_inverse=True)
         for u, (seed, block) in enumerate(keys.tolist()):
@@ -190,16 +246,15 @@ class _Core:
     def _build(self, n, scenarios, config, params, generator, max_no_conflict_skips):
         if not _is_int(max_no_conflict_skips) or max_no_conflict_skips < 1:
             raise ValueError(f"max_no_conflict_skips={max_no_conflict_skips!r} is invalid: must be an int >= 1")
-        if config is not None and not isinstance(config, SimConfig):
-            raise TypeError(f"config: expected a fe3lite.SimConfig or None, got {type(config).__name__}")
+        config = _resolve_config(scenarios, config, params, generator)
         self.sim = Simulator(batch_size=n, config=config)
         self.config = self.sim.config
-        self.source = _ScenarioSource(scenarios, generator, params, self.sim.device)
+        self.source = _ScenarioSource(scenarios, generator, params, self.sim.device, self.config)
         self.max_no_conflict_skips = int(max_no_conflict_skips)
         self._n = n
         # sub-environment i of n plays stream indices i, i + n, i + 2n, ... of the stream's seed
         self.scheduler = Schedule(n, assign="strided", size=self.source.size)
-        self._src = torch.zeros(n, len(SCENARIO), dtype=torch.float32, device=self.sim.device)
+        self._src = torch.zeros(n, self.config.scenario_columns, dtype=torch.float32, device=self.sim.device)
         self._action = torch.zeros(n, dtype=torch.int64, device=self.sim.device)
         self._scenario_index = np.zeros(n, dtype=np.int64)
         self._center = self.config.center_action
@@ -248,7 +303,7 @@ class _Core:
                 "crossing_time_offset_s": labels["crossing_time_offset_s"], "skipped_no_conflict": skipped}
 
     def _read(self):
-        """Host copies of the buffers: obs (n, 10) float32, state, flags."""
+        """Host copies of the buffers: obs (n, config.obs_dim) float32, state, flags."""
         return (self.sim.obs.cpu().numpy().copy(), self.sim.state.cpu().numpy().copy(),
                 self.sim.flags.cpu().numpy().copy())
 
@@ -271,12 +326,15 @@ class _Core:
 
 
 class Fe3liteGymEnv(_Core, gymnasium.Env):
-    """One pairwise conflict scenario at a time (see the module docstring for spaces, reward,
+    """One conflict scenario at a time (see the module docstring for spaces, reward,
     termination and scenario streams).
 
     scenarios: a fixed ``ScenarioSet`` to cycle through, or None to generate scenarios with
-    ``generator`` ("paper") and ``params`` (dict of ``PaperParams`` fields, or a PaperParams).
-    config: the ``SimConfig`` (reward weights in ``config.reward``).
+    ``generator`` ("paper" or "multi") and ``params`` (dict of the generator's fields, or a
+    PaperParams / MultiParams; "multi" takes ``n_intruders`` from ``config`` when params leave it out).
+    config: the ``SimConfig`` (reward weights in ``config.reward``; ``n_intruders``, and
+    ``obs_intruders``, the neighbours in the observation). None: ``SimConfig()`` with the number of
+    intruders of the scenarios (the fixed set's, or ``params["n_intruders"]`` of "multi").
     max_no_conflict_skips: consecutive scenarios without a detected conflict tolerated before
     ``reset`` raises.
 
@@ -288,7 +346,7 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, scenarios: ScenarioSet | None = None, *, config: SimConfig | None = None,
-                 params: dict | PaperParams | None = None, generator: str = "paper",
+                 params: dict | PaperParams | MultiParams | None = None, generator: str = "paper",
                  max_no_conflict_skips: int = 1000, render_mode: str | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is invalid: allowed None or 'rgb_array' (a matplotlib "
@@ -297,10 +355,14 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         self._build(1, scenarios, config, params, generator, max_no_conflict_skips)
         self._renderer = None
         if render_mode == "rgb_array":
+            if self.config.n_intruders > 1:
+                raise ValueError(f"render_mode='rgb_array' draws one intruder; with config.n_intruders="
+                                 f"{self.config.n_intruders} write MCAP logs (fe3lite.tracklog) and open them with "
+                                 "viewer/")
             from .gym_render import EncounterRenderer
 
             self._renderer = EncounterRenderer(self.config.nmac_radius_m, self.config.lookahead_s)
-        self.observation_space = _observation_space()
+        self.observation_space = _observation_space(self.config)
         self.action_space = spaces.Discrete(self.config.n_actions)
         self._episode_over = True
         self._has_reset = False
@@ -397,7 +459,7 @@ class Fe3liteVectorEnv(_Core, VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int, scenarios: ScenarioSet | None = None, *, config: SimConfig | None = None,
-                 params: dict | PaperParams | None = None, generator: str = "paper",
+                 params: dict | PaperParams | MultiParams | None = None, generator: str = "paper",
                  max_no_conflict_skips: int = 1000, render_mode: str | None = None):
         if not _is_int(num_envs) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r} is invalid: must be an int >= 1")
@@ -406,7 +468,7 @@ class Fe3liteVectorEnv(_Core, VectorEnv):
         self.render_mode = None
         self.num_envs = int(num_envs)
         self._build(self.num_envs, scenarios, config, params, generator, max_no_conflict_skips)
-        self.single_observation_space = _observation_space()
+        self.single_observation_space = _observation_space(self.config)
         self.single_action_space = spaces.Discrete(self.config.n_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
