@@ -5,7 +5,9 @@
     fe3lite evaluate CKPT --count 1000 --seed 7 --side both
 
 The scenario set is a file written by ``fe3lite.ScenarioSet.save`` or generated here with the
-'paper' generator (default: the run's validation set). Every scenario is flown to the
+run's generator, 'paper' or 'multi' (default: the run's validation set). A set of another
+number of intruders than the run's is flown with that number (the network's observation width,
+``obs_intruders``, stays). Every scenario is flown to the
 ownship's destination after its episode, so a resolution that later loses separation counts
 as a failure (``deconflicted_strict_pct``). Writes the metrics (and the per-scenario
 outcomes) as JSON, atomically, and the trajectory log (MCAP) of the first
@@ -58,7 +60,8 @@ def _evaluate(args) -> int:
     from fe3lite.atomic import json_safe, write_json
     from fe3lite.config import ConfigError, SimConfig, from_dict
     from fe3lite.scenarios import ScenarioSet
-    from rl.policy import CheckpointError, GreedyPolicy, load_qnet, read_checkpoint
+    from rl.policy import CheckpointError, GreedyPolicy, check_fits, load_qnet, read_checkpoint
+    from rl.pools import family_params
 
     from . import progress, summary
 
@@ -75,6 +78,7 @@ def _evaluate(args) -> int:
         raise CheckpointError(f"{args.checkpoint}: the network has {ck['net']['n_actions']} actions, its simulator "
                               f"config {sim_cfg.n_actions} (max_offset_deg={sim_cfg.max_offset_deg}, "
                               f"offset_step_deg={sim_cfg.offset_step_deg})")
+    check_fits(ck["net"], sim_cfg, args.checkpoint)
     ck_path = Path(args.checkpoint).resolve()
     # runs/<name>/checkpoints/x.pt -> runs/<name>/eval.json; any other checkpoint (models/default.pt)
     # -> runs/eval-<stem>/eval.json
@@ -89,11 +93,19 @@ def _evaluate(args) -> int:
     qnet = load_qnet(args.checkpoint, rt.device)
     if args.scenarios:
         scen = ScenarioSet.load(args.scenarios)
+        if scen.n_intruders != sim_cfg.n_intruders:
+            if sim_cfg.obs_intruders >= scen.n_intruders:
+                raise ConfigError(f"--scenarios: {args.scenarios} has {scen.n_intruders} intruder(s) per scenario, "
+                                  f"the network observes {sim_cfg.obs_intruders} besides the most urgent one: it "
+                                  f"needs sets of more than {sim_cfg.obs_intruders} intruders")
+            sim_cfg = sim_cfg.replace(n_intruders=scen.n_intruders)
     else:
         count = args.count or run_cfg.get("val_scenarios", 100)
         seed = args.seed if args.seed is not None else run_cfg.get("val_seed", 2)
         side = args.side or run_cfg.get("val_side", "right")
-        scen = fe3lite.generate("paper", count, seed=seed, params={"side": side})
+        generator = run_cfg.get("generator", "paper")
+        scen = fe3lite.generate(generator, count, seed=seed, params=family_params(
+            generator, {"side": side}, run_cfg.get("generator_params"), sim_cfg.n_intruders))
     sim = fe3lite.Simulator(min(args.batch, len(scen)), sim_cfg, device=rt.device)
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "scenarios": repr(scen), "generator": scen.generator,
             "params": scen.params, "seed": scen.seed, "backend": rt.backend, "versions": fe3lite.runtime.versions()}
@@ -107,7 +119,7 @@ def _evaluate(args) -> int:
     bar = progress.RolloutProgress(len(scen), "evaluate" + (" + log" if logger else ""), not args.no_progress)
     t0 = time.perf_counter()
     try:
-        outcomes = rollout.run(sim, scen, GreedyPolicy(qnet), flyout=True, on_event=progress.chain(logger, bar))
+        outcomes = rollout.run(sim, scen, GreedyPolicy(qnet, source=args.checkpoint), flyout=True, on_event=progress.chain(logger, bar))
     finally:
         bar.close()
         if logger is not None:

@@ -12,6 +12,9 @@ Presets:
   100,000 training scenarios (256 per epoch), demonstrations from the exhaustive search
   (pretraining and a share of every batch), validation on seed 3 (no evaluation set).
 - ``tiny``: seconds; for smoke tests.
+- ``multi-quick``: the multi-intruder family (docs/spec.md §7): 4 intruders per scenario, the 2
+  nearest besides the most urgent one in the observation (26 features), intruders from both
+  sides, 3 short epochs (a few minutes on 2 CPU cores).
 """
 
 import dataclasses
@@ -41,6 +44,10 @@ class TrainConfig:
     val_scenarios: int = 100
     val_seed: int = 2
     val_side: str = "right"
+    # scenario family of the training and validation sets (docs/spec.md §7): with "multi", intruder 0
+    # and the ownship are the paper family of train_side / val_side
+    generator: str = "paper"             # "paper" (pairwise) or "multi" (sim.n_intruders intruders)
+    generator_params: dict = field(default_factory=dict)  # multi: MultiParams fields but n_intruders, paper
     num_envs: int = 0                    # parallel scenarios in the env; 0 = all training scenarios
     shuffle: bool = False                # shuffle the training order each epoch
     epochs: int = 50
@@ -145,6 +152,36 @@ class TrainConfig:
             _bad("name", self.name, "a relative path inside the runs folder (no leading '/', no '..')")
         if self.num_envs > 65536 * 16:
             _bad("num_envs", self.num_envs, "<= 1,048,576")
+        self._check_family()
+
+    def _check_family(self):
+        from fe3lite.scenarios import MultiParams, ScenarioError
+
+        k = self.sim.n_intruders
+        if self.generator not in ("paper", "multi"):
+            _bad("generator", self.generator, "'paper' or 'multi'")
+        if self.generator == "paper" and k > 1:
+            _bad("generator", self.generator, f"'multi' when sim.n_intruders > 1 (it is {k})")
+        if not isinstance(self.generator_params, dict):
+            _bad("generator_params", self.generator_params, "an object of MultiParams fields")
+        if self.generator == "paper" and self.generator_params:
+            _bad("generator_params", self.generator_params, "{} with generator='paper' (train_side / val_side set "
+                 "the paper family)")
+        # JSON form (lists), so that the config compares equal to itself read back from config.json
+        object.__setattr__(self, "generator_params", {k: list(v) if isinstance(v, tuple) else v
+                                                      for k, v in self.generator_params.items()})
+        if self.generator == "multi":
+            for key in ("n_intruders", "paper"):
+                if key in self.generator_params:
+                    _bad("generator_params", self.generator_params, f"without {key!r} (set by "
+                         + ("sim.n_intruders)" if key == "n_intruders" else "train_side / val_side)"))
+            try:
+                MultiParams.from_dict({**self.generator_params, "n_intruders": k})
+            except ScenarioError as e:
+                raise ConfigError(f"TrainConfig.generator_params: {e}") from None
+            if self.demo_scenarios:
+                _bad("demo_scenarios", self.demo_scenarios, "0 with generator='multi' (the exhaustive search's "
+                     "demonstrations are pairwise)")
 
     @property
     def run_name(self) -> str:
@@ -199,6 +236,10 @@ PRESETS = {
                     label_fraction=0.5, sim=SimConfig()),
     "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
                  warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
+    "multi-quick": dict(generator="multi", train_scenarios=256, train_side="both", val_scenarios=100, val_side="both",
+                        epochs=3, updates_per_step=8, lr=1e-4, batch_size=256, eps_end=0.1,
+                        eps_anneal_transitions=100_000, replay_size=200_000,
+                        sim=SimConfig(n_intruders=4, obs_intruders=2)),
 }
 
 

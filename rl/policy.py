@@ -5,6 +5,7 @@ Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the train
 
     {"format": "fe3lite.ddqn", "version": 1,
      "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu"},
+     # obs_dim: SimConfig.obs_dim of its simulator, 10 + 8 x obs_intruders
      "qnet": <state_dict>,
      "run_config": <TrainConfig.to_dict(), the simulator config under "sim">,
      "progress": {"epoch": int, "transitions": int, "updates": int}}   # best.pt: also "best": True
@@ -14,7 +15,9 @@ Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the train
 ``"replay"`` (the replay buffer), ``"history"`` (the metrics rows) and ``"rng"``
 (``{"torch": ..., "cuda": [...]}``). ``save_checkpoint`` writes the minimal form (format,
 version, net, qnet, plus any extra keys given). Only "format", "version", "net" and "qnet"
-are needed to act.
+are needed to act. A network reads observations of one width: a simulator whose
+``config.obs_dim`` differs (another ``obs_intruders``) is refused (``GreedyPolicy``,
+``check_fits``); the number of intruders itself may differ.
 """
 
 import os
@@ -48,14 +51,40 @@ def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), acti
     return nn.Sequential(*layers)
 
 
-class GreedyPolicy:
-    """policy(sim) -> argmax_a Q(sim.obs, a) as int64 (B,), for ``fe3lite.rollout.run``."""
+def obs_intruders_of(obs_dim: int) -> int:
+    """The ``SimConfig.obs_intruders`` whose observation has ``obs_dim`` features."""
+    from fe3lite.layout import OBS_DIM, OBS_NEIGHBOUR
 
-    def __init__(self, qnet: nn.Module):
+    return (obs_dim - OBS_DIM) // len(OBS_NEIGHBOUR)
+
+
+def fit_error(source, net_obs_dim: int, sim_obs_dim: int) -> str:
+    return (f"{source}: the network reads {net_obs_dim} observation features (SimConfig.obs_intruders="
+            f"{obs_intruders_of(net_obs_dim)}), the simulator gives {sim_obs_dim} (obs_intruders="
+            f"{obs_intruders_of(sim_obs_dim)}): fly it with SimConfig(obs_intruders={obs_intruders_of(net_obs_dim)})")
+
+
+def check_fits(net: dict, config, path="checkpoint"):
+    """Refuse a checkpoint's "net" whose observation width is not ``config.obs_dim``."""
+    if net["obs_dim"] != config.obs_dim:
+        raise CheckpointError(fit_error(path, net["obs_dim"], config.obs_dim))
+
+
+class GreedyPolicy:
+    """policy(sim) -> argmax_a Q(sim.obs, a) as int64 (B,), for ``fe3lite.rollout.run``.
+    A simulator whose observation width is not the network's input width is refused
+    (CheckpointError naming ``source``)."""
+
+    def __init__(self, qnet: nn.Module, source: str = "policy"):
         self.qnet = qnet
+        self.source = source
+        first = next((m for m in qnet.modules() if isinstance(m, nn.Linear)), None)
+        self.obs_dim = first.in_features if first is not None else None
 
     @torch.no_grad()
     def __call__(self, sim):
+        if self.obs_dim is not None and sim.obs.shape[-1] != self.obs_dim:
+            raise CheckpointError(fit_error(self.source, self.obs_dim, sim.obs.shape[-1]))
         return self.qnet(sim.obs).argmax(dim=-1)
 
 
@@ -95,7 +124,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
 
 def check_net_spec(net, path="checkpoint"):
     """Refuse a "net" entry that does not describe a Q-network this simulator can feed."""
-    from fe3lite import OBS_DIM
+    from fe3lite.layout import MAX_INTRUDERS, OBS_DIM, OBS_NEIGHBOUR
     from fe3lite.params import MAX_ACTIONS
 
     if not isinstance(net, dict):
@@ -104,9 +133,11 @@ def check_net_spec(net, path="checkpoint"):
     if missing:
         raise CheckpointError(f"{path}: net metadata lacks {missing} (needs {NET_KEYS})")
     hidden, n = net["hidden"], net["n_actions"]
-    if net["obs_dim"] != OBS_DIM or isinstance(net["obs_dim"], bool):
-        raise CheckpointError(f"{path}: net obs_dim={net['obs_dim']!r} is invalid: the simulator's observation "
-                              f"has {OBS_DIM} entries")
+    d, nb = net["obs_dim"], len(OBS_NEIGHBOUR)
+    if (not isinstance(d, int) or isinstance(d, bool) or d < OBS_DIM or (d - OBS_DIM) % nb
+            or (d - OBS_DIM) // nb >= MAX_INTRUDERS):
+        raise CheckpointError(f"{path}: net obs_dim={d!r} is invalid: the simulator's observation has "
+                              f"{OBS_DIM} + {nb} x obs_intruders entries (obs_intruders in 0..{MAX_INTRUDERS - 1})")
     if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_ACTIONS:
         raise CheckpointError(f"{path}: net n_actions={n!r} is invalid: must be an int in 1..{MAX_ACTIONS}")
     if (not isinstance(hidden, (list, tuple)) or not hidden
@@ -135,4 +166,4 @@ def load_qnet(path, device="cpu") -> nn.Module:
 
 def load_policy(path, device="cpu") -> GreedyPolicy:
     """Greedy policy of a checkpoint, ready for ``fe3lite.rollout.run``."""
-    return GreedyPolicy(load_qnet(path, device))
+    return GreedyPolicy(load_qnet(path, device), source=os.fspath(path))

@@ -5,6 +5,9 @@
   sides) and of the stress families' parameter ranges (crossing-time offset U[-7, 7] s,
   airspeeds U[10, 20] m/s, wind U[0, 10] m/s), each part from its own seed derived from
   ``train_seed``. No seed reserved for evaluation (``fe3lite.evalsets.RESERVED_SEEDS``) is used.
+  With ``generator="multi"`` (K > 1 intruders, docs/spec.md §7) every part is the multi family
+  whose intruder 0 and ownship are that part's paper family (``family_params``).
+- ``family_params``: the ``fe3lite.generate`` params of a run's scenario family.
 - ``exhaustive_demos``: the transitions of the exhaustive search's episodes on a set of
   scenarios, (s, a, r, s', terminated), for demonstration losses and pretraining.
 """
@@ -31,23 +34,34 @@ def part_seeds(train_seed: int) -> list:
     return [10_000 + 10 * train_seed + k for k in range(len(MIXED_PARTS))]
 
 
-def training_pool(count: int, seed: int, mix: str, side: str) -> ScenarioSet:
+def family_params(generator: str, paper: dict, generator_params=None, n_intruders: int = 1) -> dict:
+    """``fe3lite.generate(generator, ..., params=...)`` params: the paper family's ``paper`` fields
+    as they are, or the multi family of ``n_intruders`` with them as its pairwise part (plus
+    ``generator_params``: further ``MultiParams`` fields)."""
+    if generator == "paper":
+        return dict(paper)
+    return {**dict(generator_params or {}), "n_intruders": n_intruders, "paper": dict(paper)}
+
+
+def training_pool(count: int, seed: int, mix: str, side: str, generator: str = "paper", generator_params=None,
+                  n_intruders: int = 1) -> ScenarioSet:
+    family = lambda paper: family_params(generator, paper, generator_params, n_intruders)  # noqa: E731
     if mix == "paper":
         if seed in RESERVED_SEEDS:
             raise ConfigError(f"TrainConfig.train_seed={seed} is invalid: it is reserved for evaluation sets")
-        return fe3lite.generate("paper", count, seed=seed, params={"side": side})
+        return fe3lite.generate(generator, count, seed=seed, params=family({"side": side}))
     if mix != "mixed":
         raise ConfigError(f"TrainConfig.train_mix={mix!r} is invalid: must be 'paper' or 'mixed'")
     sizes = [count // len(MIXED_PARTS) + (k < count % len(MIXED_PARTS)) for k in range(len(MIXED_PARTS))]
-    parts = [fe3lite.generate("paper", n, seed=s, params=p)
+    parts = [fe3lite.generate(generator, n, seed=s, params=family(p))
              for n, s, p in zip(sizes, part_seeds(seed), MIXED_PARTS) if n > 0]
     table = np.concatenate([p.table for p in parts])
     labels = {k: np.concatenate([p.labels[k] for p in parts]) for k in parts[0].labels}
     # interleave the parts so that any slice of the pool mixes them
     order = np.argsort(np.concatenate([np.arange(len(p.table)) * len(parts) + j for j, p in enumerate(parts)]),
                        kind="stable")
-    return ScenarioSet(table[order], {k: v[order] for k, v in labels.items()}, "paper",
-                       {"mixed": [dict(p) for p in MIXED_PARTS]}, seed)
+    return ScenarioSet(table[order], {k: v[order] for k, v in labels.items()}, generator,
+                       {"mixed": [family(p) for p in MIXED_PARTS]}, seed)
 
 
 @torch.no_grad()

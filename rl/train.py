@@ -47,12 +47,15 @@ EVAL_EXTRA = ("deconflicted_strict_pct", "los_after_resolution_count", "min_sep_
 
 
 def scenario_sets(cfg: TrainConfig):
-    """(training scenarios, validation scenarios); with pool_scenarios, the training set is the pool."""
-    from .pools import training_pool
+    """(training scenarios, validation scenarios); with pool_scenarios, the training set is the pool.
+    Both of ``cfg.generator``'s family (multi: ``cfg.sim.n_intruders`` intruders)."""
+    from .pools import family_params, training_pool
 
     n = max(cfg.pool_scenarios, cfg.train_scenarios)
-    train = training_pool(n, cfg.train_seed, cfg.train_mix, cfg.train_side)
-    val = fe3lite.generate("paper", cfg.val_scenarios, seed=cfg.val_seed, params={"side": cfg.val_side})
+    k = cfg.sim.n_intruders
+    train = training_pool(n, cfg.train_seed, cfg.train_mix, cfg.train_side, cfg.generator, cfg.generator_params, k)
+    val = fe3lite.generate(cfg.generator, cfg.val_scenarios, seed=cfg.val_seed,
+                           params=family_params(cfg.generator, {"side": cfg.val_side}, cfg.generator_params, k))
     return train, val
 
 
@@ -65,7 +68,7 @@ def epsilon_at(cfg: TrainConfig, transitions: int) -> float:
 
 
 def net_spec(cfg: TrainConfig, n_actions: int) -> dict:
-    return {"obs_dim": fe3lite.OBS_DIM, "n_actions": n_actions, "hidden": list(cfg.hidden),
+    return {"obs_dim": cfg.sim.obs_dim, "n_actions": n_actions, "hidden": list(cfg.hidden),
             "activation": cfg.activation}
 
 
@@ -99,7 +102,7 @@ class Trainer:
         sim = make_simulator(cfg.envs, cfg.sim, device=self.device, remote=cfg.remote)
         self.env = Fe3liteEnv(sim, self.train_set, schedule="epoch", validate_actions=False)
         self.n_actions = sim.n_actions
-        self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
+        self.qnet = build_qnet(cfg.sim.obs_dim, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
         self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
         self.egreedy = make_egreedy(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                     annealing_num_steps=cfg.eps_anneal_transitions, device=self.device)

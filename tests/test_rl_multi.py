@@ -118,3 +118,112 @@ def test_gymnasium_env_infers_and_checks_the_number_of_intruders(multi8):
     assert si[10] == 1.0 and 0 <= si[11] <= 180            # present, its time to conflict
     with pytest.raises(ValueError, match=r"expected \(\.\.\., 26 \(SimConfig.obs_intruders=2\)\)"):
         obs_to_si(obs[:18], CFG)
+
+
+# ------------------------------------------------------------------ training ----------
+MODELS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(scope="module")
+def multi_run(tmp_path_factory):
+    """One epoch of the tiny preset on the multi family, K = 4, two neighbours observed."""
+    from rl.config import preset
+    from rl.train import Trainer
+
+    out = tmp_path_factory.mktemp("multi_run")
+    cfg = preset("tiny", epochs=1, generator="multi", generator_params={"time_offset_s": [-10, 10]},
+                 log_tracks=False, sim=CFG)
+    trainer = Trainer(cfg, out, progress=False)
+    final = trainer.run()
+    return out, trainer, final
+
+
+def test_training_on_the_multi_family_writes_a_checkpoint_that_flies_k4(multi_run):
+    import baselines
+    from fe3lite import rollout
+    from rl.policy import read_checkpoint
+
+    out, trainer, final = multi_run
+    assert trainer.env.table.shape[1] == CFG.scenario_columns == 34
+    assert trainer.train_set.n_intruders == trainer.val_set.n_intruders == K
+    assert trainer.val_set.generator == "multi" and trainer.val_set.params["time_offset_s"] == [-10.0, 10.0]
+    assert trainer.qnet[0].in_features == 26
+    assert final["epochs"] == 1 and final["connected"] == 4
+    ck = read_checkpoint(out / "checkpoints" / "last.pt")
+    assert ck["net"]["obs_dim"] == 26
+    assert (ck["run_config"]["sim"]["n_intruders"], ck["run_config"]["sim"]["obs_intruders"]) == (K, OBS_K)
+    agent = baselines.make("ddqn", checkpoint=out / "checkpoints" / "best.pt")
+    scen = fe3lite.generate("multi", 6, seed=11, params={"n_intruders": K})
+    outcomes = rollout.run(fe3lite.Simulator(6, CFG), scen, agent, flyout=False)
+    connected = outcomes["phase"] != fe3lite.Phase.NO_CONFLICT
+    assert connected.sum() == 6 and np.all((outcomes["terminated"] | outcomes["truncated"])[connected] == 1)
+    assert np.all(outcomes["steps"] > 0)
+
+
+def test_a_checkpoint_refuses_a_simulator_of_another_observation_width(multi_run):
+    import baselines
+    from fe3lite import rollout
+    from rl.policy import CheckpointError
+
+    out, _, _ = multi_run
+    scen = fe3lite.generate("multi", 2, seed=11, params={"n_intruders": K})
+    pairwise = baselines.make("ddqn", checkpoint=MODELS / "default.pt")          # obs_dim 10
+    with pytest.raises(CheckpointError, match=r"default.pt: the network reads 10 observation features "
+                                              r"\(SimConfig.obs_intruders=0\), the simulator gives 26 "
+                                              r"\(obs_intruders=2\): fly it with SimConfig\(obs_intruders=0\)"):
+        rollout.run(fe3lite.Simulator(2, CFG), scen, pairwise)
+    # with obs_intruders=0 it sees the most urgent intruder's 10 features and flies K = 4
+    rollout.run(fe3lite.Simulator(2, CFG.replace(obs_intruders=0)), scen, pairwise, flyout=False)
+    multi = baselines.make("ddqn", checkpoint=out / "checkpoints" / "last.pt")
+    with pytest.raises(CheckpointError, match=r"reads 26 observation features .* gives 10"):
+        rollout.run(fe3lite.Simulator(2), fe3lite.generate("paper", 2, seed=1), multi)
+
+
+def test_evaluate_cli_flies_a_multi_checkpoint_on_its_family(multi_run, tmp_path, capsys):
+    import json
+
+    from fe3lite_cli import evaluate
+
+    out, _, _ = multi_run
+    res = tmp_path / "eval.json"
+    rc = evaluate.main([str(out / "checkpoints" / "last.pt"), "--count", "3", "--seed", "7", "--out", str(res),
+                        "--no-log", "--no-progress", "--json"])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads(res.read_text())
+    assert doc["metrics"]["connected"] == 3 and doc["generator"] == "multi"
+    # a pairwise set is refused: the network observes 2 neighbours
+    pw = tmp_path / "pw.json"
+    fe3lite.generate("paper", 3, seed=1).save(pw)
+    rc = evaluate.main([str(out / "checkpoints" / "last.pt"), "--scenarios", str(pw), "--out", str(res), "--no-log",
+                        "--no-progress"])
+    assert rc == 2 and "needs sets of more than 2 intruders" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(sim=CFG), "TrainConfig.generator='paper' is invalid: must be 'multi' when sim.n_intruders > 1"),
+    (dict(generator="dense"), "TrainConfig.generator='dense' is invalid: must be 'paper' or 'multi'"),
+    (dict(generator_params={"time_offset_s": [-1, 1]}), "TrainConfig.generator_params=.* must be {} with "
+                                                        "generator='paper'"),
+    (dict(generator="multi", sim=CFG, generator_params={"n_intruders": 3}), "without 'n_intruders'"),
+    (dict(generator="multi", sim=CFG, generator_params={"intruder_side": "up"}),
+     "TrainConfig.generator_params: params.intruder_side='up' is invalid"),
+    (dict(generator="multi", sim=CFG, train_scenarios=8, demo_scenarios=4),
+     "TrainConfig.demo_scenarios=4 is invalid: must be 0 with generator='multi'"),
+])
+def test_bad_multi_training_configs_are_refused(overrides, message):
+    from fe3lite.config import ConfigError
+    from rl.config import preset
+
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        preset("tiny", **overrides)
+
+
+def test_multi_quick_preset_and_overrides():
+    from rl.config import TrainConfig, apply_overrides, preset
+
+    c = preset("multi-quick")
+    assert (c.generator, c.sim.n_intruders, c.sim.obs_intruders, c.sim.obs_dim) == ("multi", 4, 2, 26)
+    assert TrainConfig.from_dict(c.to_dict()) == c
+    c8 = apply_overrides(preset("quick"), ["generator=multi", "sim.n_intruders=8", "sim.obs_intruders=3",
+                                           'generator_params={"crossing_distance_m": [1000, 5000]}'])
+    assert (c8.sim.n_intruders, c8.sim.obs_dim, c8.generator_params) == (8, 34, {"crossing_distance_m": [1000, 5000]})
