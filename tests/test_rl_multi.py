@@ -227,3 +227,14 @@ def test_multi_quick_preset_and_overrides():
     c8 = apply_overrides(preset("quick"), ["generator=multi", "sim.n_intruders=8", "sim.obs_intruders=3",
                                            'generator_params={"crossing_distance_m": [1000, 5000]}'])
     assert (c8.sim.n_intruders, c8.sim.obs_dim, c8.generator_params) == (8, 34, {"crossing_distance_m": [1000, 5000]})
+
+
+def test_mixed_pool_of_the_multi_family():
+    from rl.pools import MIXED_PARTS, training_pool
+
+    pool = training_pool(8, 1, "mixed", "both", "multi", {"time_offset_s": [-5, 5]}, 3)
+    assert (len(pool), pool.n_intruders, pool.generator) == (8, 3, "multi")
+    assert [p["paper"] for p in pool.params["mixed"]] == [dict(p) for p in MIXED_PARTS]
+    # intruder 0 and the ownship are the paper pool's (the pairwise part of each multi scenario)
+    paper = training_pool(8, 1, "mixed", "both")
+    assert np.array_equal(pool.table[:, :16], paper.table)
