@@ -86,7 +86,8 @@ class Fe3liteEnv(EnvBase):
                                     f"({cols} columns)")
             return scenarios.tensor(sim.device)
         if not isinstance(scenarios, torch.Tensor):
-            raise TypeError(f"scenarios: expected a ScenarioSet or a (N, {cols}) tensor, got {type(scenarios).__name__}")
+            raise TypeError(f"scenarios: expected a ScenarioSet or a (N, {cols}) tensor, "
+                            f"got {type(scenarios).__name__}")
         validate_table(scenarios.detach().cpu().double().numpy(), "scenarios", n_intruders=k)
         return scenarios.to(device=sim.device, dtype=torch.float32).contiguous()
 
