@@ -168,8 +168,8 @@ class TrainConfig:
             _bad("generator_params", self.generator_params, "{} with generator='paper' (train_side / val_side set "
                  "the paper family)")
         # JSON form (lists), so that the config compares equal to itself read back from config.json
-        object.__setattr__(self, "generator_params", {k: list(v) if isinstance(v, tuple) else v
-                                                      for k, v in self.generator_params.items()})
+        object.__setattr__(self, "generator_params", {name: list(v) if isinstance(v, tuple) else v
+                                                      for name, v in self.generator_params.items()})
         if self.generator == "multi":
             for key in ("n_intruders", "paper"):
                 if key in self.generator_params:
