@@ -219,11 +219,16 @@ def test_bad_multi_training_configs_are_refused(overrides, message):
 
 
 def test_multi_quick_preset_and_overrides():
+    import json
+
     from rl.config import TrainConfig, apply_overrides, preset
 
     c = preset("multi-quick")
     assert (c.generator, c.sim.n_intruders, c.sim.obs_intruders, c.sim.obs_dim) == ("multi", 4, 2, 26)
     assert TrainConfig.from_dict(c.to_dict()) == c
+    t = preset("tiny", generator="multi", sim=CFG, generator_params={"time_offset_s": (-10, 10)})
+    assert t.generator_params == {"time_offset_s": [-10, 10]}                 # the JSON form
+    assert TrainConfig.from_dict(json.loads(json.dumps(t.to_dict()))) == t    # as read back from config.json
     c8 = apply_overrides(preset("quick"), ["generator=multi", "sim.n_intruders=8", "sim.obs_intruders=3",
                                            'generator_params={"crossing_distance_m": [1000, 5000]}'])
     assert (c8.sim.n_intruders, c8.sim.obs_dim, c8.generator_params) == (8, 34, {"crossing_distance_m": [1000, 5000]})
