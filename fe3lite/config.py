@@ -171,8 +171,9 @@ class SimConfig:
         _check(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_INTRUDERS, "SimConfig.n_intruders",
                v, f"an int in 1..{MAX_INTRUDERS}")
         v = self.obs_intruders
-        _check(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < self.n_intruders,
-               "SimConfig.obs_intruders", v, f"an int in 0..n_intruders-1 ({self.n_intruders - 1})")
+        _check(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INTRUDERS,
+               "SimConfig.obs_intruders", v, f"an int in 0..{MAX_INTRUDERS - 1} (blocks beyond the other "
+               "intruders present are marked absent)")
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")

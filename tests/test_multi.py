@@ -335,7 +335,7 @@ def test_same_seed_same_result_whatever_the_batch_size():
     ({"n_intruders": 65}, ["SimConfig.n_intruders", "1..64"]),
     ({"n_intruders": 2.0}, ["SimConfig.n_intruders", "an int"]),
     ({"n_intruders": True}, ["SimConfig.n_intruders"]),
-    ({"n_intruders": 3, "obs_intruders": 3}, ["SimConfig.obs_intruders", "0..n_intruders-1"]),
+    ({"n_intruders": 3, "obs_intruders": 64}, ["SimConfig.obs_intruders", "0..63"]),
     ({"obs_intruders": -1}, ["SimConfig.obs_intruders"]),
 ])
 def test_a_bad_k_is_refused_naming_the_field(kwargs, words):
