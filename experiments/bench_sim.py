@@ -205,12 +205,15 @@ def main():
               f"{'x pairwise':>10} |")
         print(f"|{'-' * 5}|{'-' * 21}|{'-' * 14}|{'-' * 17}|{'-' * 12}|")
         for r in multi:
-            ratio = "" if pairwise is None else f"{r['decisions_per_s_median'] / pairwise['decisions_per_s_median']:.2f}"
+            # against the pairwise steps with the same masked reset (the multi-intruder reset takes a mask)
+            base = None if pairwise is None else pairwise["mask_reset_decisions_per_s_median"]
+            ratio = "" if base is None else f"{r['decisions_per_s_median'] / base:.2f}"
             print(f"| {r['intruders']:>3} | {r['decisions_per_s_median'] / 1e6:>17.2f} M | "
                   f"{r['pair_steps_per_s_median'] / 1e6:>10.2f} M | {r['cpu_ns_per_decision_median']:>15.0f} | "
                   f"{ratio:>10} |")
-        print("x pairwise: the decision rate over the pairwise simulator's at the same B in this run (K = 1 "
-              "there is the pairwise work through the multi-intruder kernels; K > 1 is more work per decision)")
+        print("x pairwise: the decision rate over the pairwise simulator's with the same masked reset, at the same "
+              "B in this run (K = 1 there is the pairwise work through the multi-intruder kernels; K > 1 is more "
+              "work per decision)")
     print(f"NumPy twin (float64, {twin['rows']} rows x {twin['steps']} steps, {twin['decisions']} decisions): "
           f"{twin['decisions_per_s']:.0f} decisions/s, {twin['cpu_ns_per_decision'] / 1e3:.0f} CPU us/decision")
     if rt.backend == "cpu":
