@@ -163,11 +163,23 @@ def test_a_format_2_pairwise_log_still_reads_and_a_pairwise_run_writes_the_same_
     tracklog.log_rollout(fe3lite.Simulator(2), scen, mixed_policy, new_path, {"run": "format-2 fixture"},
                          scene=False, location=False, log_epoch_unix_s=1.7e9)
 
-    def messages(p):
+    def content(p):
+        """topic -> its messages in file order; a track's segments joined into one set of columns
+        (where the writer cut segments depends on the wall clock: flush_interval_s)."""
+        out = {}
         with open(p, "rb") as f:
-            return [(c.topic, m.log_time, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages()]
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False):
+                out.setdefault(c.topic, []).append(json.loads(m.data))
+        for topic, msgs in out.items():
+            if topic.endswith("/track"):
+                msgs.sort(key=lambda d: d["segment"])
+                out[topic] = {k: [v for d in msgs for v in d[k]] for k, v in msgs[0].items() if isinstance(v, list)}
+        return out
 
-    assert messages(new_path) == messages(V2_FIXTURE)
+    want, got = content(V2_FIXTURE), content(new_path)
+    assert sorted(got) == sorted(want) and len(want["/scenarios/0001/track"]["time_s"]) > 100
+    for topic in want:
+        assert got[topic] == want[topic], topic
     new = read_log(new_path)
     for k, tr in old.scenarios.items():
         assert all(np.array_equal(tr.columns[c], new.scenarios[k].columns[c], equal_nan=True) for c in tr.columns)
@@ -245,21 +257,29 @@ def test_a_log_cut_between_a_track_and_its_intruder_segment_still_reads(mrun, tm
     from mcap.writer import Writer
 
     last = max(json.loads(m.data)["segment"] for _, c, m in msgs if c.topic == "/scenarios/0000/intruders")
-    dst = tmp_path / "cut.mcap"
-    with open(dst, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
-        cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for k, c in summary.channels.items()}
-        for _, c, m in msgs:
-            if c.topic == "/scenarios/0000/intruders" and json.loads(m.data)["segment"] == last:
-                continue
-            w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
-        w.finish()
-    full, cut = read_log(path).scenarios[0], read_log(dst).scenarios[0]
+    assert last >= 1                   # a segment per simulator call (tracklog_helpers.multi_log)
+
+    def without(name, drop):
+        dst = tmp_path / name
+        with open(dst, "wb") as f:
+            w = Writer(f)
+            w.start()
+            sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+            cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                    for k, c in summary.channels.items()}
+            for _, c, m in msgs:
+                if c.topic == "/scenarios/0000/intruders" and drop(json.loads(m.data)["segment"]):
+                    continue
+                w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
+            w.finish()
+        return read_log(dst).scenarios[0]
+
+    full, cut = read_log(path).scenarios[0], without("cut.mcap", lambda seg: seg == last)
     assert 0 < len(cut) < len(full) and cut.intruders["x"].shape == (len(cut), MULTI_K) == cut.intruder_xyz.shape[:2]
     assert len(cut.primary) == len(cut) and np.array_equal(cut.t, full.t[:len(cut)])
+    # with every intruder segment lost the scenario keeps its K and no samples, not a pairwise view
+    none = without("none.mcap", lambda seg: True)
+    assert len(none) == 0 and none.n_intruders == MULTI_K and none.intruder_xyz.shape == (0, MULTI_K, 3)
 
 
 # ------------------------------------------------------------------ the viewer ---

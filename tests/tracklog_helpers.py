@@ -42,7 +42,7 @@ MULTI_PARAMS = {"n_intruders": MULTI_K, "crossing_distance_m": [1500.0, 4500.0],
 
 def multi_log(tmp_path_factory):
     """(path, recorder, truth, scenarios) of a short K = 3 run ('multi' family, 4 scenarios,
-    batch 3: two batches, one padded), written once per process. truth[sid] lists what the
+    batch 3: two batches, one padded; a segment per simulator call), written once per process. truth[sid] lists what the
     simulator held after every reset/step/flyout call for that scenario: (time_s,
     intruders (K, len(layout.INTRUDER)), primary, pairwise intr_x, intr_y)."""
     if "multi" not in _cache:
@@ -55,8 +55,9 @@ def multi_log(tmp_path_factory):
         sim = fe3lite.Simulator(3, fe3lite.SimConfig(n_intruders=MULTI_K))
         truth = {}
         first = [0]
+        # flush_interval_s=0: a segment per simulator call, whatever the machine's speed
         with tracklog.TrackLogger(path, metadata={"run": "multi"}, origin=ORIGIN, scenarios=scen,
-                                  recorder=tracklog.TrackRecorder()) as log:
+                                  recorder=tracklog.TrackRecorder(), flush_interval_s=0) as log:
             def hook(kind, s, rows):
                 log(kind, s, rows)
                 if kind == "reset" and truth:

@@ -356,13 +356,14 @@ def _check_version(path, v):
 
 def _intruder_columns(path, sid, info, segs, isegs):
     """The track segments that have their intruder segment (a file cut between the two loses the
-    last one), and the intruders' (n, K) columns and primary over those segments."""
+    last one; a scenario cut before its first intruder segment keeps no samples), and the
+    intruders' (n, K) columns and primary over those segments."""
     k = info.get("n_intruders")
     routes = info.get("intruders")
     where = f"{path}: scenario {sid}"
     if not isinstance(k, int) or isinstance(k, bool) or k < 2 or not isinstance(routes, list) or len(routes) != k:
-        raise LogError(f"{where}: has intruder segments but its ScenarioInfo n_intruders={k!r} / intruders "
-                       "do not describe K >= 2 intruders")
+        raise LogError(f"{where}: its ScenarioInfo n_intruders={k!r} / intruders do not describe K >= 2 "
+                       "intruders (and it has intruder segments, or claims K > 1)")
     by_seg = {m.get("segment"): m for m in isegs}
     segs = [m for m in segs if m.get("segment") in by_seg]
     cols = {name: [] for name in (*INTRUDER_FLOAT_FIELDS, *INTRUDER_BOOL_FIELDS)}
@@ -400,8 +401,8 @@ def _intruder_columns(path, sid, info, segs, isegs):
 def _track_from_segments(path, sid, info, segs, evs, outcome, isegs=None) -> ScenarioTrack:
     segs = sorted(segs, key=lambda m: m.get("segment", 0))
     intruders = primary = None
-    if isegs:
-        segs, intruders, primary = _intruder_columns(path, sid, info, segs, isegs)
+    if isegs or info.get("n_intruders", 1) != 1:     # a K > 1 scenario, even if its intruder segments are lost
+        segs, intruders, primary = _intruder_columns(path, sid, info, segs, isegs or [])
     cols = {k: np.array([np.nan if v is None else v for m in segs for v in m.get(k, ())], dtype=np.float64)
             for k in FLOAT_FIELDS}
     n = len(cols["time_s"])
