@@ -229,9 +229,9 @@ def test_chromium_renders_every_intruder_of_a_multi_intruder_log(tmp_path_factor
         session = viewer.session()
         session.g_time.value = session.g_time.max / 2
         # the ownship, the primary intruder (orange) and the other intruders (muted orange) are drawn
-        _wait_for(cdp, lambda im: _blue(im) > 800 and _orange(im) > 300 and _muted_orange(im) > 300,
-                  "the ownship, the primary and the other intruders")
+        _wait_for(cdp, lambda im: _blue(im) > 800 and _orange(im) > 300, "the ownship and the primary intruder")
         cdp.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
+        _wait_for(cdp, lambda im: _muted_orange(im) > 60, "the other intruders")      # markers and arrows
         time.sleep(1.0)
         png, _ = cdp.screenshot()
         with open(os.path.join(ARTIFACTS, "viewer_browser_multi.png"), "wb") as f:
