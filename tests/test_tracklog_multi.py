@@ -371,3 +371,22 @@ def test_log_tracks_writes_a_multi_intruder_log(tmp_path, capsys):
         assert main(["eval", *argv, "--count", "2", "--arch", "cpu", "--out", str(tmp_path / "x.mcap")]) == 2
         err = capsys.readouterr().err
         assert phrase in err and err.count("\n") == 1, err
+
+
+def test_bench_log_runs_with_several_intruders(capsys):
+    """Smoke test of the logging benchmark's entry point (a benchmark, so nothing is timed here)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_log", os.path.join(ROOT, "experiments", "bench_log.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        assert mod.main(["--counts", "3", "--repeats", "1", "--intruders", str(MULTI_K)]) == 0
+    finally:
+        torch.set_num_threads(threads)          # the benchmark pins torch to one thread
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["intruders"] == MULTI_K and out["results"][0]["scenarios"] == 3
+    assert out["results"][0]["samples"] > 100 and out["results"][0]["messages"] > 0
