@@ -366,8 +366,8 @@ def test_log_tracks_writes_a_multi_intruder_log(tmp_path, capsys):
     assert log.metadata["fe3lite.run"]["scenario_set"]["generator"] == "multi"
     for argv, phrase in ((["--intruders", "3"], "needs --generator multi"),
                          (["--generator", "multi", "--intruders", "0"], "n_intruders=0 is invalid"),
-                         (["--generator", "multi", "--intruders", "2", "--obs-intruders", "2"],
-                          "obs_intruders=2 is invalid")):
+                         (["--generator", "multi", "--intruders", "2", "--obs-intruders", "-1"],
+                          "obs_intruders=-1 is invalid")):
         assert main(["eval", *argv, "--count", "2", "--arch", "cpu", "--out", str(tmp_path / "x.mcap")]) == 2
         err = capsys.readouterr().err
         assert phrase in err and err.count("\n") == 1, err
