@@ -71,6 +71,8 @@ class TrainConfig:
     pretrain_updates: int = 0            # updates on demonstrations alone before the first epoch
     dagger_states: int = 0               # states the agent visits per epoch labelled by the exhaustive search
     label_fraction: float = 0.25         # share of every mini-batch drawn from those labels (margin loss only)
+    n_step: int = 1                      # n-step returns (rl/nstep.py): bootstrap gamma^k Q(s_t+k), k <= n
+    dueling: bool = False                # dueling head: Q = V + A - mean(A) (rl/policy.py)
     # simulator and reward (docs/spec.md §2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -131,6 +133,10 @@ class TrainConfig:
             _bad("label_fraction", self.label_fraction, "in [0, 1) with label_fraction + demo_fraction < 1")
         if self.pretrain_updates and not self.demo_scenarios:
             _bad("pretrain_updates", self.pretrain_updates, "0 unless demo_scenarios > 0")
+        if not isinstance(self.n_step, int) or isinstance(self.n_step, bool) or not 1 <= self.n_step <= 64:
+            _bad("n_step", self.n_step, "an int in 1..64")
+        if not isinstance(self.dueling, bool):
+            _bad("dueling", self.dueling, "true or false")
         if self.activation not in ("leaky_relu", "relu", "tanh"):
             _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden

@@ -15,6 +15,10 @@ backward pass of the MLP (no autograd graph, no TensorDict per update), sampling
 the replay buffer's storage on the training device and keeping the loss statistics on device,
 so that its update loop makes no host round-trip. ``tests/test_learner.py`` checks that the two
 give the same loss, gradients and parameters on the same batch.
+
+With n-step returns (``rl/nstep.py``) a stored transition carries ``steps_to_next_obs`` = k and
+the bootstrap term is discounted by gamma^k (TorchRL's TD(0) estimator reads the key; the fused
+learner's ``n_step > 1`` does the same). Demonstration rows stay one-step (k = 1).
 """
 
 import torch
@@ -129,14 +133,19 @@ class FusedLearner(_LossStats):
     """The same Double DQN update with a manual MLP forward/backward and fused Adam.
 
     qnet must be an ``nn.Sequential`` of Linear layers separated by one kind of elementwise
-    activation (LeakyReLU, ReLU or Tanh), as built by ``rl.policy.build_qnet``.
+    activation (LeakyReLU, ReLU or Tanh), optionally ending in a ``DuelingHead``, as built by
+    ``rl.policy.build_qnet``.
     """
 
     name = "fused"
 
     def __init__(self, qnet: nn.Sequential, replay, *, lr, gamma, soft_update_zeta, batch_size,
-                 private_ops: bool = True):
+                 private_ops: bool = True, n_step: int = 1):
+        from .policy import DuelingHead
+
         self.qnet = qnet
+        self.n_step = n_step
+        self.dueling = isinstance(qnet[-1], DuelingHead)
         # torch._fused_adam_, aten.leaky_relu_backward and the replay storage's tensors are not
         # public API: use them where this torch / TorchRL has them (private_ops=True), else the
         # public equivalents (Optimizer.step, elementwise backward, storage.get)
@@ -145,7 +154,7 @@ class FusedLearner(_LossStats):
                                                                   "tanh_backward"),
                         "storage": private_ops}
         self.linears = [m for m in qnet if isinstance(m, nn.Linear)]
-        acts = [m for m in qnet if not isinstance(m, nn.Linear)]
+        acts = [m for m in qnet if not isinstance(m, (nn.Linear, DuelingHead))]
         if len(acts) != len(self.linears) - 1 or len({type(a) for a in acts}) > 1:
             raise ValueError("FusedLearner needs Linear layers separated by one kind of activation")
         self.act = acts[0] if acts else None
@@ -222,6 +231,8 @@ class FusedLearner(_LossStats):
                 if keep:
                     zs.append(z)
                     hs.append(h)
+            elif self.dueling:                 # [V, A] -> V + A - mean(A)
+                h = z[:, :1] + z[:, 1:] - z[:, 1:].mean(dim=-1, keepdim=True)
             else:
                 h = z
         return h, zs, hs
@@ -230,10 +241,11 @@ class FusedLearner(_LossStats):
         """Loss and gradients of the Double DQN objective on one batch (no optimiser step)."""
         return self._loss_and_grads(torch.cat([obs, next_obs]), action, reward, terminated)
 
-    def _loss_and_grads(self, obs_both, action, reward, terminated, n_demo=0, td_weight=None):
+    def _loss_and_grads(self, obs_both, action, reward, terminated, n_demo=0, td_weight=None, discount=None):
         """As ``loss_and_grads`` with s and s' stacked in one (2b, obs_dim) tensor. The last
         ``n_demo`` rows are demonstrations: they add the large-margin loss of DQfD (Hester et
-        al. 2018), demo_weight * mean(max_a [Q(s, a) + margin [a != a_E]] - Q(s, a_E))."""
+        al. 2018), demo_weight * mean(max_a [Q(s, a) + margin [a != a_E]] - Q(s, a_E)).
+        discount: per-row gamma^k of n-step transitions (b, 1); None: gamma."""
         p = [t.detach() for t in self.params]
         b = obs_both.shape[0] // 2
         next_obs = obs_both[b:]
@@ -247,7 +259,7 @@ class FusedLearner(_LossStats):
             # max(...).indices: the first maximum, as argmax, at half its cost on the CPU
             a_star = q_next_online.max(dim=-1, keepdim=True).indices
             v_next = q_next_target.gather(-1, a_star)
-            y = reward + self.gamma * (1.0 - terminated) * v_next
+            y = reward + (self.gamma if discount is None else discount) * (1.0 - terminated) * v_next
         a = action.unsqueeze(-1)
         q_sa = q.gather(-1, a)
         td = q_sa - y
@@ -265,6 +277,8 @@ class FusedLearner(_LossStats):
             w = self.demo_weight / n_demo
             minus = torch.full((n_demo, 1), -w, dtype=qd.dtype, device=qd.device)
             g[b - n_demo:] += torch.zeros_like(qd).scatter_(-1, best.indices, w).scatter_add_(-1, ad, minus)
+        if self.dueling:                      # dQ/dV = 1, dQ_j/dA_i = [i == j] - 1/n_actions
+            g = torch.cat([g.sum(dim=-1, keepdim=True), g - g.mean(dim=-1, keepdim=True)], dim=-1)
         grads = [None] * len(p)
         n = len(p) // 2
         for k in range(n - 1, -1, -1):
@@ -284,13 +298,19 @@ class FusedLearner(_LossStats):
             self._views_len = len(self.replay)
         self._views = (st["observation"], st["action"], st["next", "reward"], st["next", "observation"],
                        st["next", "terminated"])
+        if self.n_step > 1:
+            self._views += (st["steps_to_next_obs"],)
         return self._views
 
+    def _discount(self, steps):
+        """gamma^k (b, 1) in the dtype TorchRL's estimator computes it in (its gamma buffer's)."""
+        return torch.as_tensor(self.gamma, dtype=torch.float32, device=steps.device).pow(steps).reshape(-1, 1)
+
     def _sample_stacked(self):
-        """A uniform mini-batch: ([s; s'] (2b, obs_dim), a, r, terminated), gathered from the
-        replay storage into a preallocated buffer (no concatenation)."""
+        """A uniform mini-batch: ([s; s'] (2b, obs_dim), a, r, terminated, discount or None),
+        gathered from the replay storage into a preallocated buffer (no concatenation)."""
         stale = self._views is None or (self._views_len is not None and self._views_len != len(self.replay))
-        obs, act, rew, nobs, term = self._storage_views() if stale else self._views
+        obs, act, rew, nobs, term, *steps = self._storage_views() if stale else self._views
         b = self.batch_size
         if getattr(self, "_x", None) is None or self._x.shape[1] != obs.shape[1]:
             self._x = torch.empty(2 * b, obs.shape[1], dtype=obs.dtype, device=obs.device)
@@ -298,11 +318,12 @@ class FusedLearner(_LossStats):
         torch.index_select(obs, 0, idx, out=self._x[:b])
         torch.index_select(nobs, 0, idx, out=self._x[b:])
         pick = lambda t: torch.index_select(t, 0, idx)  # noqa: E731
-        return self._x, pick(act), pick(rew).reshape(-1, 1), pick(term).reshape(-1, 1).to(obs.dtype)
+        disc = self._discount(pick(steps[0])) if steps else None
+        return self._x, pick(act), pick(rew).reshape(-1, 1), pick(term).reshape(-1, 1).to(obs.dtype), disc
 
     def sample(self):
         """A uniform mini-batch (s, a, r, s', terminated)."""
-        x, act, rew, term = self._sample_stacked()
+        x, act, rew, term, _ = self._sample_stacked()
         b = self.batch_size
         return x[:b].clone(), act, rew, x[b:].clone(), term
 
@@ -315,12 +336,13 @@ class FusedLearner(_LossStats):
     def update(self, n: int):
         if self.demos is not None and self.n_demo:
             for _ in range(n):
-                self._apply(*self._loss_and_grads(*self._sample_with_demos(self.batch_size - self.n_demo),
-                                                  n_demo=self.n_demo, td_weight=self._td_weight))
+                x, act, rew, term, disc = self._sample_with_demos(self.batch_size - self.n_demo)
+                self._apply(*self._loss_and_grads(x, act, rew, term, n_demo=self.n_demo, td_weight=self._td_weight,
+                                                  discount=disc))
             return
         for _ in range(n):
-            x, act, rew, term = self._sample_stacked()
-            self._apply(*self._loss_and_grads(x, act, rew, term))
+            x, act, rew, term, disc = self._sample_stacked()
+            self._apply(*self._loss_and_grads(x, act, rew, term, discount=disc))
 
     # -- demonstrations (DQfD-style): a fixed set of expert transitions, a share of every batch
     demos = None
@@ -356,29 +378,33 @@ class FusedLearner(_LossStats):
         self._td_weight = w
 
     def _sample_with_demos(self, n_replay: int):
-        """[s; s'] (2b, d), a, r, terminated: n_replay rows from the replay, then the demo rows
-        (transitions, then DAgger labels, which carry s' = s and no TD weight)."""
+        """[s; s'] (2b, d), a, r, terminated, discount or None: n_replay rows from the replay, then
+        the demo rows (one-step transitions, then DAgger labels, which carry s' = s and no TD weight)."""
         d = self.demos
         nd = self.batch_size - n_replay - (self.n_label if self.labels is not None else 0)
         j = torch.randint(d["obs"].shape[0], (nd,), device=d["obs"].device)
+        ones = torch.ones(nd, dtype=torch.int64, device=d["obs"].device)
         parts = [(d["obs"][j], d["action"][j], d["reward"][j].reshape(-1, 1), d["next_obs"][j],
-                  d["terminated"][j].reshape(-1, 1))]
+                  d["terminated"][j].reshape(-1, 1), ones)]
         if self.labels is not None and self.n_label:
             lab = self.labels
             k = torch.randint(lab["obs"].shape[0], (self.n_label,), device=lab["obs"].device)
             zero = torch.zeros(self.n_label, 1, device=lab["obs"].device)
-            parts.append((lab["obs"][k], lab["action"][k], zero, lab["obs"][k], zero + 1.0))
+            parts.append((lab["obs"][k], lab["action"][k], zero, lab["obs"][k], zero + 1.0,
+                          torch.ones(self.n_label, dtype=torch.int64, device=zero.device)))
         if n_replay:
-            obs, act, rew, nobs, term = self._views or self._storage_views()
+            obs, act, rew, nobs, term, *steps = self._views or self._storage_views()
             i = torch.randint(len(self.replay), (n_replay,), device=obs.device)
-            parts.insert(0, (obs[i], act[i], rew[i].reshape(-1, 1), nobs[i], term[i].reshape(-1, 1).to(obs.dtype)))
-        o, a, r, no, t = (torch.cat(x) for x in zip(*parts))
-        return torch.cat([o, no]), a, r, t
+            parts.insert(0, (obs[i], act[i], rew[i].reshape(-1, 1), nobs[i], term[i].reshape(-1, 1).to(obs.dtype),
+                             steps[0][i] if steps else torch.ones_like(act[i])))
+        o, a, r, no, t, k = (torch.cat(x) for x in zip(*parts))
+        return torch.cat([o, no]), a, r, t, (self._discount(k) if self.n_step > 1 else None)
 
     def pretrain(self, n: int):
         """n updates on demonstrations only (before any environment step)."""
         for _ in range(n):
-            self._apply(*self._loss_and_grads(*self._sample_with_demos(0), n_demo=self.batch_size))
+            x, act, rew, term, disc = self._sample_with_demos(0)
+            self._apply(*self._loss_and_grads(x, act, rew, term, n_demo=self.batch_size, discount=disc))
 
     @torch.no_grad()
     def soft_update(self):

@@ -4,7 +4,8 @@ Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the train
 (``checkpoints/epoch_NNN.pt``, ``best.pt``, ``last.pt``) holds::
 
     {"format": "fe3lite.ddqn", "version": 1,
-     "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu"},
+     "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu",
+             "dueling": False},           # optional; absent means False
      "qnet": <state_dict>,
      "run_config": <TrainConfig.to_dict(), the simulator config under "sim">,
      "progress": {"epoch": int, "transitions": int, "updates": int}}   # best.pt: also "best": True
@@ -29,21 +30,38 @@ CHECKPOINT_VERSION = 1
 ACTIVATIONS = {"leaky_relu": nn.LeakyReLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-NET_KEYS = ("obs_dim", "n_actions", "hidden", "activation")
+NET_KEYS = ("obs_dim", "n_actions", "hidden", "activation")       # required; "dueling" is optional (False)
 
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used; the message says why."""
 
 
-def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), activation: str = "leaky_relu"):
-    """MLP obs_dim -> hidden... -> n_actions (memorandum 3: 10 -> 64 -> 64 -> 64 -> 91, LeakyReLU)."""
+class DuelingHead(nn.Module):
+    """Q(s, a) = V(s) + A(s, a) - mean_a A(s, a) from one (..., 1 + n_actions) tensor [V, A]
+    (Wang et al. 2016, Eq. 9; the combination of TorchRL's ``DuelingMlpDQNet``)."""
+
+    def forward(self, va):
+        v, a = va[..., :1], va[..., 1:]
+        return v + a - a.mean(dim=-1, keepdim=True)
+
+
+def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), activation: str = "leaky_relu",
+               dueling: bool = False):
+    """MLP obs_dim -> hidden... -> n_actions (memorandum 3: 10 -> 64 -> 64 -> 64 -> 91, LeakyReLU).
+
+    dueling: the last layer gives [V, A] (1 + n_actions outputs from the shared trunk), combined
+    by ``DuelingHead``. TorchRL's ``DuelingMlpDQNet`` gives each stream its own hidden layers;
+    linear streams on the shared trunk keep the network a ``Sequential`` of Linear layers, which
+    the fused learner's hand-written backward pass needs."""
     if activation not in ACTIVATIONS:
         raise ValueError(f"activation={activation!r} is invalid: must be one of {sorted(ACTIVATIONS)}")
     layers, d = [], obs_dim
     for h in hidden:
         layers += [nn.Linear(d, h), ACTIVATIONS[activation]()]
         d = h
+    if dueling:
+        return nn.Sequential(*layers, nn.Linear(d, 1 + n_actions), DuelingHead())
     layers.append(nn.Linear(d, n_actions))
     return nn.Sequential(*layers)
 
@@ -115,16 +133,20 @@ def check_net_spec(net, path="checkpoint"):
     if net["activation"] not in ACTIVATIONS:
         raise CheckpointError(f"{path}: net activation={net['activation']!r} is invalid: must be one of "
                               f"{sorted(ACTIVATIONS)}")
+    if not isinstance(net.get("dueling", False), bool):
+        raise CheckpointError(f"{path}: net dueling={net['dueling']!r} is invalid: must be true or false")
 
 
 def load_qnet(path, device="cpu") -> nn.Module:
     ck = read_checkpoint(path)
     net = ck["net"]
-    qnet = build_qnet(net["obs_dim"], net["n_actions"], tuple(net["hidden"]), net["activation"])
+    dueling = net.get("dueling", False)
+    qnet = build_qnet(net["obs_dim"], net["n_actions"], tuple(net["hidden"]), net["activation"], dueling)
     try:
         qnet.load_state_dict(ck["qnet"])
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not match the network it declares "
+        kind = "a dueling head (dueling: true)" if dueling else "a plain head (no 'dueling', or dueling: false)"
+        raise CheckpointError(f"{path}: weights do not match the network it declares, with {kind} "
                               f"({' '.join(str(e).split())})") from None
     for name, t in qnet.state_dict().items():
         if not torch.isfinite(t).all():

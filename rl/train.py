@@ -66,7 +66,7 @@ def epsilon_at(cfg: TrainConfig, transitions: int) -> float:
 
 def net_spec(cfg: TrainConfig, n_actions: int) -> dict:
     return {"obs_dim": fe3lite.OBS_DIM, "n_actions": n_actions, "hidden": list(cfg.hidden),
-            "activation": cfg.activation}
+            "activation": cfg.activation, "dueling": cfg.dueling}
 
 
 def _device(cfg: TrainConfig) -> torch.device:
@@ -99,7 +99,8 @@ class Trainer:
         sim = make_simulator(cfg.envs, cfg.sim, device=self.device, remote=cfg.remote)
         self.env = Fe3liteEnv(sim, self.train_set, schedule="epoch", validate_actions=False)
         self.n_actions = sim.n_actions
-        self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation).to(self.device)
+        self.qnet = build_qnet(fe3lite.OBS_DIM, self.n_actions, cfg.hidden, cfg.activation,
+                               cfg.dueling).to(self.device)
         self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
         self.egreedy = make_egreedy(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                     annealing_num_steps=cfg.eps_anneal_transitions, device=self.device)
@@ -108,8 +109,12 @@ class Trainer:
         self.replay = ReplayBuffer(storage=LazyTensorStorage(cfg.replay_size, device=self.device),
                                    batch_size=cfg.batch_size)
         kw = dict(lr=cfg.lr, gamma=cfg.gamma, soft_update_zeta=cfg.soft_update_zeta, batch_size=cfg.batch_size)
+        self.nstep = None
+        if cfg.n_step > 1:                   # n-step transitions (rl/nstep.py) go to the replay
+            from .nstep import NStepReturns
+            self.nstep = NStepReturns(cfg.n_step, cfg.gamma)
         if cfg.learner == "fused":
-            self.learner = FusedLearner(self.qnet, self.replay, **kw)
+            self.learner = FusedLearner(self.qnet, self.replay, n_step=cfg.n_step, **kw)
         else:
             self.learner = TorchRLLearner(self.actor, self.replay, **kw)
         self.demo_info = {}
@@ -171,9 +176,14 @@ class Trainer:
                 batch = data.select(*REPLAY_KEYS)[rows]
                 self.epoch_return.index_add_(0, batch["scenario"].reshape(-1).clamp(min=0),
                                              batch["next", "reward"].reshape(-1).to(self.epoch_return.dtype))
-                self.replay.extend(batch)
+                if self.nstep is None:
+                    self.replay.extend(batch)
                 self.transitions += n
                 self.egreedy.eps.fill_(epsilon_at(cfg, self.transitions))
+            if self.nstep is not None:      # every step, idle rows included, keeps each row's window in order
+                ready = self.nstep.push(data, REPLAY_KEYS)
+                if ready is not None:
+                    self.replay.extend(ready)
             if len(self.replay) >= cfg.warmup_transitions and cfg.updates_per_step:
                 self.learner.update(cfg.updates_per_step)
                 self.updates += cfg.updates_per_step
@@ -352,6 +362,8 @@ class Trainer:
         if self.best is not None and self.best["epoch"] == self.epoch:    # this epoch is the new best
             atomic_torch_save({**ck, "progress": {**ck["progress"], "best": True}},
                               self.out / "checkpoints" / "best.pt")
+        if self.nstep is not None:
+            ck["nstep"] = self.nstep.state_dict()
         ck.update({
             "best": self.best,
             "learner": self.learner.state_dict(), "egreedy": self.egreedy.state_dict(),
@@ -376,6 +388,8 @@ class Trainer:
         self.learner.load_state_dict(ck["learner"])
         self.egreedy.load_state_dict(ck["egreedy"])
         self.replay.load_state_dict(_to_device(ck["replay"], self.device))
+        if self.nstep is not None:
+            self.nstep.load_state_dict(_to_device(ck["nstep"], self.device))
         if isinstance(self.learner, FusedLearner):
             self.learner._views = None
         self.history = list(ck["history"])
