@@ -13,6 +13,7 @@ A space file is YAML (docs/sweeps.md has the full schema)::
     params:                         # swept fields, by --set key, one distribution each
       lr: {loguniform: [1.0e-5, 1.0e-3]}
       gamma: {grid: [0.95, 0.99]}
+      n_step: {grid: [1, 3, 5]}     # any TrainConfig field by its --set key
       sim.reward.w_nmac: {choice: [0.0, -1.0]}
     metric: val/deconflicted_pct    # what ASHA (and Optuna) optimise
     mode: max

@@ -198,3 +198,16 @@ def test_nstep_with_demonstrations_and_resume(tmp_path):
 def test_bad_n_step_is_refused(value):
     with pytest.raises(ConfigError, match=r"TrainConfig.n_step=.* must be an int in 1..64"):
         preset("tiny", n_step=value)
+
+
+def test_n_step_and_dueling_can_be_swept_and_bad_values_fail_at_load():
+    from rl.sweep_space import SpaceError, from_dict
+
+    space = from_dict({"preset": "tiny", "design": "one_at_a_time",
+                       "params": {"n_step": {"grid": [1, 3, 5]}, "dueling": {"grid": [False, True]}}})
+    cfgs = [space.config(t["params"], t["seed"]) for t in space.trials()]
+    assert [(c.n_step, c.dueling) for c in cfgs] == [(1, False), (3, False), (5, False), (1, True)]
+    with pytest.raises(SpaceError, match=r"params.n_step.grid\[1\]: .*n_step=0 is invalid: must be an int in 1..64"):
+        from_dict({"preset": "tiny", "params": {"n_step": {"grid": [1, 0]}}})
+    with pytest.raises(SpaceError, match=r"params.n_step.uniform\[0\]: override 'n_step': expected an int"):
+        from_dict({"preset": "tiny", "params": {"n_step": {"uniform": [1, 5]}}})
