@@ -22,6 +22,10 @@ Transitions come out n steps after they were collected (TorchRL keeps n steps, o
 window needs); the steps still held when an epoch ends come out at the start of the next one,
 unchanged (every window is closed by its episode's end). The held steps are saved in
 ``last.pt`` so that a resumed run is the same as one never interrupted.
+
+Cost: ``push`` adds two host reads per collected step to the trainer's one (TorchRL's transform
+counts the episodes in the window with ``.item()``; the number of valid rows sizes the rows
+picked), and a few TensorDict operations on (B, n + 1) steps.
 """
 
 import torch
