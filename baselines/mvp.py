@@ -25,8 +25,15 @@ BlueSky implements it (``bluesky/traffic/asas/mvp.py``), reduced to one resolvin
 4. Heading-only: the commanded course is the direction of v_own + dv at unchanged speed,
    expressed as an offset from the original route, mirrored into the route frame,
    quantised to the nearest action (1 deg) and clamped to +-45 deg.
-5. No conflict detected (e.g. after the turn has pushed d_cpa past R): hold the current
-   offset, as BlueSky holds the resolution track until the conflict is over. The simulator
+5. Several intruders (a multi-intruder simulator, ``sim.intruders``): steps 1-3 for every
+   intruder the resolver detects a conflict with, and the ownship's velocity change is the
+   SUM of their dv, as BlueSky sums the resolution vectors over all conflict pairs of an
+   aircraft; step 4 then turns v_own + sum(dv) into a course. One intruder: exactly the
+   pairwise resolver.
+6. No conflict detected (e.g. after the turn has pushed d_cpa past R): hold the current
+   offset (in the world: the simulator mirrors actions by the most urgent intruder's side,
+   which can change between steps when there are several), as BlueSky holds the resolution
+   track until the conflict is over. The simulator
    ends the episode as soon as the line of sight to the destination is clear.
 """
 
@@ -39,7 +46,7 @@ from fe3lite.config import ConfigError
 from fe3lite.detection import detect
 from fe3lite.layout import S
 
-from .common import EPS_V2, center_action, geometry, last_action, offset_to_action, signed_offset_deg
+from .common import EPS_V2, center_action, held_action, intruder_geometry, offset_to_action, signed_offset_deg
 
 HEAD_ON_TURNS = ("right", "left", "bluesky")
 QUANTISERS = ("outward", "nearest")
@@ -78,7 +85,8 @@ class MVPConfig:
 
 
 class MVP:
-    """resolver(sim) -> action indices (B,); stateless, reads ``sim.state``/``sim.flags`` only."""
+    """resolver(sim) -> action indices (B,); stateless, reads ``sim.state``/``sim.flags`` (and
+    ``sim.intruders`` of a multi-intruder simulator) only."""
 
     name = "mvp"
 
@@ -93,38 +101,58 @@ class MVP:
 
     def desired_offset_deg(self, sim):
         """(world course offset in deg for every row, conflict mask): the MVP course where the
-        resolver detects a conflict (NaN elsewhere), before quantisation and clamping."""
+        resolver detects a conflict with any intruder (NaN elsewhere), before quantisation and
+        clamping: the ownship velocity plus the sum of the resolution vectors of its conflicts."""
+        g = intruder_geometry(sim)
+        dv, conflict = self.resolution_dv(sim, g)
+        if dv.shape[1] == 1:            # one intruder: its vector as it is (a sum would turn -0.0 into +0.0)
+            total = dv[:, 0]
+        else:
+            total = torch.where(conflict[..., None], dv, torch.zeros_like(dv)).sum(1)
+        any_conflict = conflict.any(1)
+        offset = signed_offset_deg(g["u"], g["n"], g["vo"] + total)
+        offset = torch.where(any_conflict, offset, torch.full_like(offset, float("nan")))
+        return offset, any_conflict
+
+    def resolution_dv(self, sim, g=None):
+        """(dv (B, K, 2) float64 m/s, conflict (B, K)): the ownship velocity change that resolves
+        each (row, intruder) pair on its own (steps 1-3 of the module docstring), and whether
+        the resolver detects that pair's conflict. Intruders are ``sim.intruders`` when the
+        simulator has several (K = 1 for a pairwise simulator); g: ``intruder_geometry(sim)``."""
         cfg, scfg = self.config, sim.config
-        g = geometry(sim)
-        r, v, vo = g["r"], g["v"], g["vo"]
+        g = intruder_geometry(sim) if g is None else g
+        r, v, vo = g["r"], g["v"], g["vo"][:, None]
+        b, k = r.shape[:2]
         radius = scfg.nmac_radius_m
         lookahead = cfg.lookahead_s if cfg.lookahead_s is not None else scfg.lookahead_s
-        vv = (v * v).sum(1)
-        f32 = lambda x: x.to(torch.float32).contiguous()       # noqa: E731  (detect's dtype)
-        det = detect(f32(g["po"]), f32(g["vo"]), f32(g["pi"]), f32(g["vi"]), radius_m=radius, lookahead_s=lookahead,
-                     broadcast_range_m=scfg.broadcast_range_m, vertical_m=scfg.nmac_height_m,
-                     own_alt=f32(sim.state[:, S.own_alt]), intruder_alt=f32(sim.state[:, S.intr_alt]), check=False)
-        t_cpa = det["t_cpa"].to(r.dtype)
-        m = r + v * t_cpa[:, None]
-        d_cpa = m.norm(dim=1)
-        dist = r.norm(dim=1)
-        conflict = det["in_conflict"] & (vv > EPS_V2) & ~g["intr_gone"]
+        vv = (v * v).sum(-1)
+
+        def f32(x):                 # (B, K, ...) -> (B K, ...) float32, detect's pairs
+            return x.expand(b, k, *x.shape[2:]).reshape(b * k, *x.shape[2:]).to(torch.float32).contiguous()
+
+        det = detect(f32(g["po"][:, None]), f32(vo), f32(g["pi"]), f32(g["vi"]), radius_m=radius,
+                     lookahead_s=lookahead, broadcast_range_m=scfg.broadcast_range_m, vertical_m=scfg.nmac_height_m,
+                     own_alt=f32(g["own_alt"][:, None]), intruder_alt=f32(g["alt"]), check=False)
+        t_cpa = det["t_cpa"].view(b, k).to(r.dtype)
+        m = r + v * t_cpa[..., None]
+        d_cpa = m.norm(dim=-1)
+        dist = r.norm(dim=-1)
+        conflict = det["in_conflict"].view(b, k) & (vv > EPS_V2) & ~g["intr_gone"]
 
         # head-on / zero miss distance: the perpendicular of r, on the side the convention picks
         safe_dist = dist.clamp_min(1e-9)
-        perp = torch.stack([r[:, 1], -r[:, 0]], dim=1) / safe_dist[:, None]       # r rotated clockwise
+        perp = torch.stack([r[..., 1], -r[..., 0]], dim=-1) / safe_dist[..., None]       # r rotated clockwise
         if cfg.head_on_turn == "bluesky":
             m_dir_ho = perp
         else:
-            right_of_vo = torch.stack([vo[:, 1], -vo[:, 0]], dim=1)
-            mirror = sim.state[:, S.mirror].to(r.dtype)
+            right_of_vo = torch.stack([vo[..., 1], -vo[..., 0]], dim=-1)
             want = 1.0 if cfg.head_on_turn == "right" else -1.0
-            # the ownship moves along -m: choose m so that -m points to the wanted side (route frame)
-            side = (perp * right_of_vo).sum(1) * mirror * want
-            m_dir_ho = torch.where((side >= 0)[:, None], -perp, perp)
+            # the ownship moves along -m: choose m so that -m points to the wanted side (the intruder's frame)
+            side = (perp * right_of_vo).sum(-1) * g["mirror"] * want
+            m_dir_ho = torch.where((side >= 0)[..., None], -perp, perp)
         head_on = d_cpa <= cfg.head_on_threshold_m
         d_abs = torch.where(head_on, torch.full_like(d_cpa, cfg.head_on_threshold_m), d_cpa)
-        m_dir = torch.where(head_on[:, None], m_dir_ho, m / d_cpa.clamp_min(1e-9)[:, None])
+        m_dir = torch.where(head_on[..., None], m_dir_ho, m / d_cpa.clamp_min(1e-9)[..., None])
 
         r_m = radius * cfg.margin
         outside = (r_m < dist) & (d_abs < dist)
@@ -132,17 +160,14 @@ class MVP:
         ratio_miss = (d_abs / safe_dist).clamp(max=1.0)
         erratum = torch.cos(torch.asin(ratio_zone) - torch.asin(ratio_miss))
         push = torch.where(outside, r_m / erratum - d_abs, r_m - d_abs)
-        dv = -(push / t_cpa.abs().clamp_min(1e-3))[:, None] * m_dir
-        new_v = vo + dv
-        offset = signed_offset_deg(g["u"], g["n"], new_v)
-        offset = torch.where(conflict, offset, torch.full_like(offset, float("nan")))
-        return offset, conflict
+        dv = -(push / t_cpa.abs().clamp_min(1e-3))[..., None] * m_dir
+        return dv, conflict
 
     @torch.no_grad()
     def __call__(self, sim) -> torch.Tensor:
         offset, conflict = self.desired_offset_deg(sim)
         offset = torch.nan_to_num(offset, nan=0.0)
-        held = last_action(sim)
+        held = held_action(sim)
         if self.config.quantise == "nearest":
             act = offset_to_action(sim, offset)
         else:   # round in the direction of the requested change, so a request is never rounded away
