@@ -20,9 +20,14 @@ resolver picks, per scenario, the *feasible* offset with the least extra energy:
   happens after), else the offset with the largest closest distance. ``feasible_count``
   reports how many were feasible.
 
+With several intruders (a multi-intruder simulator) the search is the same: every replica
+flies against all of them, and "feasible" means clear of every intruder. An offset is held in
+the world: the simulator mirrors actions by the most urgent intruder's side, which can change
+during the episode, so the replica's (and then the resolver's) action index follows it.
+
 The search is a batch of ``n_scenarios x n_actions`` rows flown by the same kernels as the
 episode itself: the replicas are exact copies of the simulator rows at connection
-(``state``/``flags``/``obs``), so the episode the resolver then flies with the chosen
+(``Simulator.copy_rows``: every buffer, all intruders included), so the episode the resolver then flies with the chosen
 offset reproduces the search's replica bit for bit. No Python loop runs over scenarios;
 large sets are searched in chunks of ``search_rows`` rows.
 """
@@ -36,7 +41,7 @@ from fe3lite.config import ConfigError
 from fe3lite.layout import F, Phase, S
 from fe3lite.sim import Simulator
 
-from .common import FLYOUT_TOLERANCE_M, center_action
+from .common import FLYOUT_TOLERANCE_M, action_to_world, center_action, world_to_action
 
 ENERGIES = ("flyout", "termination")
 
@@ -118,14 +123,13 @@ class Exhaustive:
         for chunk in rows.split(per):
             n = chunk.numel()
             ss = self._search_sim(n * n_act, sim)
-            ss.state.copy_(sim.state[chunk].repeat_interleave(n_act, 0))
-            ss.flags.copy_(sim.flags[chunk].repeat_interleave(n_act, 0))
-            ss.obs.copy_(sim.obs[chunk].repeat_interleave(n_act, 0))
-            act = torch.arange(n_act, device=sim.device, dtype=torch.int64).repeat(n)
+            ss.copy_rows(sim, chunk, n_act)
+            # each replica holds its offset in the world (the action's route frame can flip with the most urgent intruder)
+            world = action_to_world(ss, torch.arange(n_act, device=sim.device, dtype=torch.int64).repeat(n))
             end_path = torch.full((n * n_act,), math.nan, dtype=torch.float32, device=sim.device)
             end_dist = torch.full_like(end_path, math.nan)
             while bool(ss.connected.any()):
-                ss.step(act, check=False)
+                ss.step(world_to_action(ss, world), check=False)
                 ended = ss.flags[:, F.phase] == Phase.ENDED
                 end_path = torch.where(ended & end_path.isnan(), ss.state[:, S.own_path_m], end_path)
                 end_dist = torch.where(ended & end_dist.isnan(), ss.state[:, S.dist_to_dest_m], end_dist)
@@ -163,7 +167,7 @@ class Exhaustive:
     def __call__(self, sim) -> torch.Tensor:
         b = sim.batch_size
         if self._choice is None or self._choice.shape[0] != b or self._choice.device != sim.device:
-            self._choice = torch.full((b,), center_action(sim), dtype=torch.int64, device=sim.device)
+            self._choice = torch.zeros(b, dtype=torch.int64, device=sim.device)     # world offset steps
             self._searched = torch.zeros(b, dtype=torch.bool, device=sim.device)
         connected = sim.connected
         fresh = connected & (sim.flags[:, F.steps] == 0)
@@ -172,7 +176,7 @@ class Exhaustive:
         if bool(need.any()):
             rows = need.nonzero().squeeze(1)
             res = self.search(sim, rows)
-            self._choice[rows] = res.action
+            self._choice[rows] = sim.state[rows, S.mirror].to(torch.int64) * (res.action - center_action(sim))
             self._searched[rows] = True
             self.last_search = res
-        return self._choice.clone()
+        return world_to_action(sim, self._choice)

@@ -25,6 +25,9 @@ no more than in the 1 s simulator: the optimum is never worse than the exhaustiv
 from exact copies of the connected rows, so the episode the resolver then flies reproduces
 its chosen candidate bit for bit.
 
+With several intruders (a multi-intruder configuration) the candidates fly against all of
+them, and the offset is held in the world as in the exhaustive search.
+
 Because the resolver needs its own simulator configuration, ``baselines.evaluate.run``
 flies it in ``resolver.sim_config(evalset.sim_config)``; its ``decisions`` count 0.1 s steps.
 """
@@ -39,7 +42,7 @@ from fe3lite.config import ConfigError, SimConfig
 from fe3lite.layout import F, Phase, S
 from fe3lite.sim import Simulator
 
-from .common import FLYOUT_TOLERANCE_M
+from .common import FLYOUT_TOLERANCE_M, action_to_world, world_to_action
 
 
 @dataclass(frozen=True)
@@ -130,16 +133,15 @@ class Optimal:
             chunk = rows[lo:lo + per]
             c = chunk.numel()
             ss = self._search_sim(c * m, sim)
-            ss.state.copy_(sim.state[chunk].repeat_interleave(m, 0))
-            ss.flags.copy_(sim.flags[chunk].repeat_interleave(m, 0))
-            ss.obs.copy_(sim.obs[chunk].repeat_interleave(m, 0))
-            k = offset_k[lo:lo + c].reshape(-1)
+            ss.copy_rows(sim, chunk, m)
+            world = action_to_world(ss, offset_k[lo:lo + c].reshape(-1))     # held in the world, as the exhaustive search
             d = delay_steps[lo:lo + c].reshape(-1)
             end_path = torch.full((c * m,), math.nan, dtype=torch.float32, device=sim.device)
             end_dist = torch.full_like(end_path, math.nan)
             start = ss.flags[:, F.steps].clone()
             while bool(ss.connected.any()):
-                act = torch.where(ss.flags[:, F.steps] - start < d, torch.full_like(k, center), k)
+                act = torch.where(ss.flags[:, F.steps] - start < d, torch.full_like(world, center),
+                                  world_to_action(ss, world))
                 ss.step(act, check=False)
                 ended = ss.flags[:, F.phase] == Phase.ENDED
                 end_path = torch.where(ended & end_path.isnan(), ss.state[:, S.own_path_m], end_path)
@@ -223,7 +225,7 @@ class Optimal:
         b = sim.batch_size
         center = sim.config.center_action
         if self._offset is None or self._offset.shape[0] != b or self._offset.device != sim.device:
-            self._offset = torch.full((b,), center, dtype=torch.int64, device=sim.device)
+            self._offset = torch.zeros(b, dtype=torch.int64, device=sim.device)      # world offset steps
             self._delay = torch.zeros(b, dtype=torch.int64, device=sim.device)
             self._searched = torch.zeros(b, dtype=torch.bool, device=sim.device)
         connected = sim.connected
@@ -234,8 +236,9 @@ class Optimal:
             rows = need.nonzero().squeeze(1)
             k, d, de, feas = self.search(sim, rows)
             # a row searched after its first step: the delay counts from now
-            self._offset[rows] = k
+            self._offset[rows] = sim.state[rows, S.mirror].to(torch.int64) * (k - center)
             self._delay[rows] = d + steps[rows].to(torch.int64)
             self._searched[rows] = True
             self.last_choice = {"rows": rows, "offset_index": k, "delay_steps": d, "delta_e_j": de, "feasible": feas}
-        return torch.where(steps.to(torch.int64) < self._delay, torch.full_like(self._offset, center), self._offset)
+        return torch.where(steps.to(torch.int64) < self._delay, torch.full_like(self._offset, center),
+                           world_to_action(sim, self._offset))
