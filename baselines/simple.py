@@ -30,6 +30,7 @@ class DDQN:
         self.checkpoint = os.fspath(checkpoint)
         ck = read_checkpoint(self.checkpoint)
         self.n_actions = ck["net"]["n_actions"]
+        self.obs_dim = ck["net"]["obs_dim"]
         run_cfg = ck.get("run_config")
         sim = run_cfg.get("sim") if isinstance(run_cfg, dict) else None
         # the action table it was trained with (None: the checkpoint does not say)
@@ -45,6 +46,8 @@ class DDQN:
         its action indices mean the offsets it was trained with; CheckpointError if that is unknown."""
         from rl.policy import CheckpointError
 
+        if config.obs_dim != self.obs_dim:
+            raise CheckpointError(self._obs_mismatch(config))
         if config.n_actions == self.n_actions:
             return config
         if self.action_table:
@@ -56,8 +59,15 @@ class DDQN:
                               f"{config.offset_step_deg}), and the checkpoint's run config gives no action table "
                               f"that fits ({self.action_table})")
 
+    def _obs_mismatch(self, config) -> str:
+        return (f"{self.checkpoint}: the network reads {self.obs_dim} observation entries but the simulator gives "
+                f"{config.obs_dim} (SimConfig.obs_intruders={config.obs_intruders}: 10 + 8 per observed neighbour); "
+                f"fly it with obs_intruders={(self.obs_dim - 10) // 8}")
+
     @torch.no_grad()
     def __call__(self, sim) -> torch.Tensor:
+        if sim.obs.shape[1] != self.obs_dim:
+            raise ValueError(self._obs_mismatch(sim.config))
         if sim.n_actions != self.n_actions:     # its indices would mean other heading offsets
             raise ValueError(f"{self.checkpoint}: the network has {self.n_actions} actions, the simulator "
                              f"{sim.n_actions}; build the simulator with DDQN.sim_config_for(config)")

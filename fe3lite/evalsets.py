@@ -14,6 +14,15 @@ validation seed 2 is the one ``rl.config`` validates with by default, train seed
 | ``stress_speed``      | 1,000  | 1004 | both sides, ownship and intruder airspeed U[10, 20] m/s | default        |
 | ``stress_wind``       | 1,000  | 1005 | both sides, constant wind U[0, 10] m/s, direction U[0, 360) | default    |
 | ``stress_late``       | 1,000  | 1006 | both sides, paper family                             | look-ahead 90 s   |
+| ``multi_k2``          | 1,000  | 1012 | ``multi`` family, 2 intruders (intruder 0: paper family, both sides) | ``n_intruders=2`` |
+| ``multi_k4``          | 1,000  | 1014 | ``multi`` family, 4 intruders                        | ``n_intruders=4`` |
+| ``multi_k8``          | 1,000  | 1018 | ``multi`` family, 8 intruders                        | ``n_intruders=8`` |
+
+``NAMES`` are the pairwise sets (the memorandum's family and its stress variants);
+``MULTI_NAMES`` the multi-intruder ones (docs/spec.md §7: intruder 0 and the ownship are a
+paper-family encounter, further intruders cross the ownship's route at random points and
+times; K = 1 of that family is the paper family, i.e. ``test_10k``'s). They are flown with the
+pairwise observation (``obs_intruders=0``), so a pairwise-trained policy can fly them.
 
 Why +-7 s for the offset set: with equal speeds V and relative heading dpsi the original miss
 distance is V |dt| cos(dpsi / 2), at most 20 * 7 * cos(10 deg) = 138 m < 152.4 m, so every
@@ -28,6 +37,7 @@ from .scenarios import ScenarioSet, generate
 VALIDATION_SEED = 2
 TEST_SEED = 1002
 STRESS_SEEDS = {"stress_offset": 1003, "stress_speed": 1004, "stress_wind": 1005, "stress_late": 1006}
+MULTI_SEEDS = {"multi_k2": 1012, "multi_k4": 1014, "multi_k8": 1018}
 RESERVED_SEEDS = (VALIDATION_SEED, *range(1001, 1100))
 
 LATE_LOOKAHEAD_S = 90.0
@@ -112,13 +122,37 @@ def stress_late(count: int | None = None, config: SimConfig | None = None) -> Ev
                    _base(config).replace(lookahead_s=LATE_LOOKAHEAD_S))
 
 
-SETS = {f.__name__: f for f in (paper_validation, test_10k, stress_offset, stress_speed, stress_wind, stress_late)}
-NAMES = tuple(SETS)
+def _multi(name, k, count, config):
+    n = _count(name, count, 1000)
+    sc = generate("multi", n, seed=MULTI_SEEDS[name], params={"n_intruders": k, "paper": {"side": "both"}})
+    return EvalSet(name, f"multi family, {k} intruders", sc, _base(config).replace(n_intruders=k))
+
+
+def multi_k2(count: int | None = None, config: SimConfig | None = None) -> EvalSet:
+    """Two intruders: a paper-family encounter plus one crossing the ownship's route."""
+    return _multi("multi_k2", 2, count, config)
+
+
+def multi_k4(count: int | None = None, config: SimConfig | None = None) -> EvalSet:
+    """Four intruders: a paper-family encounter plus three crossing the ownship's route."""
+    return _multi("multi_k4", 4, count, config)
+
+
+def multi_k8(count: int | None = None, config: SimConfig | None = None) -> EvalSet:
+    """Eight intruders: a paper-family encounter plus seven crossing the ownship's route."""
+    return _multi("multi_k8", 8, count, config)
+
+
+_PAIRWISE = (paper_validation, test_10k, stress_offset, stress_speed, stress_wind, stress_late)
+_MULTI = (multi_k2, multi_k4, multi_k8)
+SETS = {f.__name__: f for f in (*_PAIRWISE, *_MULTI)}
+NAMES = tuple(f.__name__ for f in _PAIRWISE)
+MULTI_NAMES = tuple(f.__name__ for f in _MULTI)
 
 
 def get(name: str, count: int | None = None, config: SimConfig | None = None) -> EvalSet:
     """An evaluation set by name (see the module table); count overrides its default size
     (the first ``count`` scenarios of the same seed: a smaller set is a prefix of the full one)."""
     if name not in SETS:
-        raise ValueError(f"evaluation set {name!r} is unknown; available: {', '.join(NAMES)}")
+        raise ValueError(f"evaluation set {name!r} is unknown; available: {', '.join(SETS)}")
     return SETS[name](count, config)
