@@ -4,17 +4,22 @@
     uv run python experiments/compare.py --ddqn runs/quick-seed0/checkpoints/last.pt \\
         runs/quick-seed1/checkpoints/last.pt runs/quick-seed2/checkpoints/last.pt   # + DDQN, 3 seeds
     uv run python experiments/compare.py --sets paper_validation --count 8 --out /tmp/cmp  # smoke
+    uv run python experiments/compare.py --sets test_10k multi_k2 multi_k4 multi_k8 --count 1000 \\
+        --ddqn models/default.pt --out runs/compare_multi          # K = 1, 2, 4, 8 intruders
 
-Sets are ``fe3lite.evalsets`` (``--count`` overrides every set's size, taking the first N
-scenarios of the same seed). Resolvers are ``baselines.make`` specs, e.g. ``mvp`` or
+Sets are ``fe3lite.evalsets``: by default the pairwise ones; ``--sets test_10k multi_k2 multi_k4
+multi_k8`` compares at K = 1, 2, 4 and 8 intruders per scenario (a pairwise-trained checkpoint
+flies them seeing the most urgent intruder's 10 features). ``--count`` overrides every set's
+size (the first N scenarios of the same seed). Resolvers are ``baselines.make`` specs, e.g. ``mvp`` or
 ``mvp:quantise=nearest,head_on_turn=bluesky``; each ``--ddqn`` checkpoint is one training
 seed, reported as mean and spread (sample std) over the seeds. The exhaustive search runs
 first on each set, as the reference of the energy ratio; the optimal resolver (the best single
 turn, ``baselines.optimal``) is the reference of the second ratio.
 
 Writes to ``--out`` (atomically): ``compare.json`` (all metrics, per-seed values, settings,
-machine, versions, wall times), ``compare.md`` (one table per set), ``success_energy.png``
-(success and dE_t per resolver and set), ``energy_vs_heading.png`` (success and dE_t against
+machine, versions, wall times), ``compare.md`` (one table per set), ``summary.md`` (one table
+over all sets: success, NMAC and energy of every resolver, K the intruders per scenario),
+``success_energy.png`` (success and dE_t per resolver and set), ``energy_vs_heading.png`` (success and dE_t against
 the relative heading), ``outcomes_<set>.npz`` (per-scenario outcomes of every run).
 """
 
@@ -60,7 +65,8 @@ COLUMNS = (
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sets", nargs="+", default=list(evalsets.NAMES), metavar="SET",
-                   help=f"evaluation sets (default: all): {', '.join(evalsets.NAMES)}")
+                   help=f"evaluation sets (default: the pairwise ones, {', '.join(evalsets.NAMES)}; "
+                        f"multi-intruder: {', '.join(evalsets.MULTI_NAMES)})")
     p.add_argument("--baselines-from", default=None, metavar="DIR",
                    help="reuse the resolvers of an earlier compare.py output (its compare.json and outcomes_*.npz, "
                         "same sets and counts): their rows are copied and they are the energy references; "
@@ -76,7 +82,7 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     for s in args.sets:
         if s not in evalsets.SETS:
-            p.error(f"--sets: {s!r} is unknown; available: {', '.join(evalsets.NAMES)}")
+            p.error(f"--sets: {s!r} is unknown; available: {', '.join(evalsets.SETS)}")
     for spec in args.resolvers:
         try:
             name, _ = baselines.parse_spec(spec)
@@ -129,7 +135,7 @@ def markdown(results: dict) -> str:
     for set_name, block in results["sets"].items():
         d = block["evalset"]
         lines += [f"## {set_name}: {d['description']} ({d['count']} scenarios, seed {d['seed']}, "
-                  f"look-ahead {d['lookahead_s']:g} s)", ""]
+                  f"{_k(d)} intruder{'s' if _k(d) > 1 else ''}, look-ahead {d['lookahead_s']:g} s)", ""]
         lines.append("| resolver | " + " | ".join(h for _, h, _ in COLUMNS) + " |")
         lines.append("|---|" + "---|" * len(COLUMNS))
         for label, m in block["summary"].items():
@@ -148,6 +154,42 @@ def markdown(results: dict) -> str:
         lines += ["", f"Wall time of the set, all resolvers: {block['wall_s']:.1f} s.", ""]
     lines.append(f"Total wall time: {results['wall_s']:.1f} s on {results['machine']['cpu']} "
                  f"({results['machine']['cores']} cores, backend {results['backend']}).")
+    return "\n".join(lines) + "\n"
+
+
+def _k(evalset_description):
+    return evalset_description.get("n_intruders", 1)
+
+
+# (metric key, column header, format) of the one-table summary over all sets
+SUMMARY_COLUMNS = (
+    ("deconflicted_pct", "deconflicted %", "{:.1f}"),
+    ("nmac_count", "NMAC", "{:.0f}"),
+    ("delta_e_mean_kj", "ΔE_t mean (kJ)", "{:.3f}"),
+    ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.3f}"),
+    ("delta_e_ratio_to_optimal", "ΔE_t / optimal", "{:.3f}"),
+)
+
+
+def summary_markdown(results: dict) -> str:
+    """One table over all sets (K = intruders per scenario): success, NMAC count and energy of
+    every resolver; DDQN cells are 'mean ± std' over the seeds."""
+    lines = ["| set | K | scenarios | resolver | " + " | ".join(h for _, h, _ in SUMMARY_COLUMNS) + " |",
+             "|---|---|---|---|" + "---|" * len(SUMMARY_COLUMNS)]
+    for set_name, block in results["sets"].items():
+        d = block["evalset"]
+        for label, m in block["summary"].items():
+            cells = []
+            for key, _, fmt in SUMMARY_COLUMNS:
+                if label == "ddqn":
+                    cell = _fmt(m[key]["mean"], fmt)
+                    if cell != "–" and len(m[key]["values"]) > 1:
+                        cell += " ± " + _fmt(m[key]["std"], fmt)
+                else:
+                    cell = _fmt(m[key], fmt)
+                cells.append(cell)
+            name = label if label != "ddqn" else f"ddqn ({len(block['ddqn_seeds'])} seed{'s' * (len(block['ddqn_seeds']) > 1)})"
+            lines.append(f"| {set_name} | {_k(d)} | {d['count']} | {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -279,6 +321,9 @@ def main(argv=None) -> dict:
     rt = runtime.init()
     # every checkpoint is read (and refused if it cannot act) before any work starts
     ddqn = [baselines.make("ddqn", checkpoint=path, device=rt.device) for path in args.ddqn]
+    for res in ddqn:                    # ... and refused if it cannot fly one of the sets
+        for set_name in args.sets:
+            res.sim_config_for(evalsets.get(set_name, 1).sim_config)
     specs = sorted(args.resolvers, key=lambda s: baselines.parse_spec(s)[0] != "exhaustive")  # reference first
     t_all = time.perf_counter()
     results = {"format": "fe3lite.compare", "version": 1, "backend": rt.backend, "machine": runtime.machine(),
@@ -341,6 +386,7 @@ def main(argv=None) -> dict:
     md = markdown(_clean(results))
     _write_text_atomic(os.path.join(args.out, "compare.json"), json.dumps(_clean(results), indent=1, allow_nan=False))
     _write_text_atomic(os.path.join(args.out, "compare.md"), md)
+    _write_text_atomic(os.path.join(args.out, "summary.md"), summary_markdown(_clean(results)))
     if not args.no_plots:
         plots(_clean(results), runs_by_set, args.out)
     print(md)

@@ -59,7 +59,8 @@ class EvalSet:
         """Provenance of the set, JSON-able (for result files)."""
         return {"name": self.name, "description": self.description, "count": len(self.scenarios),
                 "generator": self.scenarios.generator, "seed": self.scenarios.seed,
-                "params": self.scenarios.params, "lookahead_s": self.sim_config.lookahead_s}
+                "params": self.scenarios.params, "lookahead_s": self.sim_config.lookahead_s,
+                "n_intruders": self.sim_config.n_intruders}
 
 
 def _count(name, count, default):
