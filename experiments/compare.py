@@ -129,6 +129,16 @@ def _fmt(v, fmt):
     return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
 
 
+def _cell(label, m, key, fmt):
+    """A table cell: the value, or for DDQN 'mean ± std' over the seeds (the mean alone for one)."""
+    if label != "ddqn":
+        return _fmt(m[key], fmt)
+    cell = _fmt(m[key]["mean"], fmt)
+    if cell != "–" and len(m[key]["values"]) > 1:
+        cell += " ± " + _fmt(m[key]["std"], fmt)
+    return cell
+
+
 def markdown(results: dict) -> str:
     """One table per set; DDQN cells are 'mean ± std' over the seeds."""
     lines = ["# Resolver comparison", ""]
@@ -139,16 +149,7 @@ def markdown(results: dict) -> str:
         lines.append("| resolver | " + " | ".join(h for _, h, _ in COLUMNS) + " |")
         lines.append("|---|" + "---|" * len(COLUMNS))
         for label, m in block["summary"].items():
-            cells = []
-            for key, _, fmt in COLUMNS:
-                if label == "ddqn":
-                    agg = m[key]
-                    cell = _fmt(agg["mean"], fmt)
-                    if cell != "–" and len(agg["values"]) > 1:
-                        cell += " ± " + _fmt(agg["std"], fmt)
-                else:
-                    cell = _fmt(m[key], fmt)
-                cells.append(cell)
+            cells = [_cell(label, m, key, fmt) for key, _, fmt in COLUMNS]
             name = label if label != "ddqn" else f"ddqn ({len(block['ddqn_seeds'])} seeds)"
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines += ["", f"Wall time of the set, all resolvers: {block['wall_s']:.1f} s.", ""]
@@ -162,13 +163,8 @@ def _k(evalset_description):
 
 
 # (metric key, column header, format) of the one-table summary over all sets
-SUMMARY_COLUMNS = (
-    ("deconflicted_pct", "deconflicted %", "{:.1f}"),
-    ("nmac_count", "NMAC", "{:.0f}"),
-    ("delta_e_mean_kj", "ΔE_t mean (kJ)", "{:.3f}"),
-    ("delta_e_ratio_to_exhaustive", "ΔE_t / exhaustive", "{:.3f}"),
-    ("delta_e_ratio_to_optimal", "ΔE_t / optimal", "{:.3f}"),
-)
+SUMMARY_COLUMNS = tuple(c for c in COLUMNS if c[0] in ("deconflicted_pct", "nmac_count", "delta_e_mean_kj",
+                                                        "delta_e_ratio_to_exhaustive", "delta_e_ratio_to_optimal"))
 
 
 def summary_markdown(results: dict) -> str:
@@ -179,16 +175,9 @@ def summary_markdown(results: dict) -> str:
     for set_name, block in results["sets"].items():
         d = block["evalset"]
         for label, m in block["summary"].items():
-            cells = []
-            for key, _, fmt in SUMMARY_COLUMNS:
-                if label == "ddqn":
-                    cell = _fmt(m[key]["mean"], fmt)
-                    if cell != "–" and len(m[key]["values"]) > 1:
-                        cell += " ± " + _fmt(m[key]["std"], fmt)
-                else:
-                    cell = _fmt(m[key], fmt)
-                cells.append(cell)
-            name = label if label != "ddqn" else f"ddqn ({len(block['ddqn_seeds'])} seed{'s' * (len(block['ddqn_seeds']) > 1)})"
+            cells = [_cell(label, m, key, fmt) for key, _, fmt in SUMMARY_COLUMNS]
+            seeds = len(block["ddqn_seeds"])
+            name = label if label != "ddqn" else f"ddqn ({seeds} seed{'s' * (seeds > 1)})"
             lines.append(f"| {set_name} | {_k(d)} | {d['count']} | {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
