@@ -96,3 +96,17 @@ def test_baselines_from_an_earlier_comparison(tmp_path, compare):
     assert new["exhaustive"]["delta_e_mean_kj"] == pytest.approx(old["exhaustive"]["delta_e_mean_kj"])
     md = (again / "compare.md").read_text()
     assert "| exhaustive |" in md and "| ddqn (2 seeds) |" in md
+
+
+def test_compare_on_multi_intruder_sets_with_a_pairwise_checkpoint(tmp_path, compare):
+    out = tmp_path / "cmp"
+    ckpt = _checkpoints(tmp_path, 1)
+    res = compare.main(["--sets", "test_10k", "multi_k4", "--count", "3", "--resolvers", "none", "mvp", "exhaustive",
+                        "--ddqn", *ckpt, "--no-plots", "--out", str(out)])
+    k4 = res["sets"]["multi_k4"]
+    assert k4["evalset"]["n_intruders"] == 4 and k4["evalset"]["seed"] == 1014
+    assert k4["summary"]["none"]["nmac_count"] == 3 and k4["summary"]["exhaustive"]["deconflicted_pct"] == 100.0
+    assert "4 intruders" in (out / "compare.md").read_text()
+    rows = [line.split(" | ")[:4] for line in (out / "summary.md").read_text().splitlines()[2:]]
+    assert rows == [["| test_10k", "1", "3", r] for r in ("none", "mvp", "exhaustive", "ddqn (1 seed)")] + \
+        [["| multi_k4", "4", "3", r] for r in ("none", "mvp", "exhaustive", "ddqn (1 seed)")]
