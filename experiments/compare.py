@@ -348,6 +348,9 @@ def main(argv=None) -> dict:
         ref = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "exhaustive"), None)
         opt = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "optimal"), None)
         summary = {spec: evaluate.summarize(runs[spec], ref, opt) for spec in specs}
+        for spec, row in old_rows.items():      # an earlier resolver against an optimal run made now
+            if opt is not None and not math.isfinite(row["delta_e_ratio_to_optimal"]):
+                row["delta_e_ratio_to_optimal"] = evaluate.summarize(runs[spec], ref, opt)["delta_e_ratio_to_optimal"]
         ordered = {**old_rows, **{s: summary[s] for s in args.resolvers}}   # table rows in the order asked for
         per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref, opt) for i in range(len(args.ddqn))]
         if per_seed:
