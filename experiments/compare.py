@@ -139,6 +139,12 @@ def _cell(label, m, key, fmt):
     return cell
 
 
+def _label(label, block):
+    """A table row's resolver name; the DDQN row says over how many seeds."""
+    seeds = len(block["ddqn_seeds"])
+    return label if label != "ddqn" else f"ddqn ({seeds} seed{'s' * (seeds != 1)})"
+
+
 def markdown(results: dict) -> str:
     """One table per set; DDQN cells are 'mean ± std' over the seeds."""
     lines = ["# Resolver comparison", ""]
@@ -150,8 +156,7 @@ def markdown(results: dict) -> str:
         lines.append("|---|" + "---|" * len(COLUMNS))
         for label, m in block["summary"].items():
             cells = [_cell(label, m, key, fmt) for key, _, fmt in COLUMNS]
-            name = label if label != "ddqn" else f"ddqn ({len(block['ddqn_seeds'])} seeds)"
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {_label(label, block)} | " + " | ".join(cells) + " |")
         lines += ["", f"Wall time of the set, all resolvers: {block['wall_s']:.1f} s.", ""]
     lines.append(f"Total wall time: {results['wall_s']:.1f} s on {results['machine']['cpu']} "
                  f"({results['machine']['cores']} cores, backend {results['backend']}).")
@@ -176,9 +181,7 @@ def summary_markdown(results: dict) -> str:
         d = block["evalset"]
         for label, m in block["summary"].items():
             cells = [_cell(label, m, key, fmt) for key, _, fmt in SUMMARY_COLUMNS]
-            seeds = len(block["ddqn_seeds"])
-            name = label if label != "ddqn" else f"ddqn ({seeds} seed{'s' * (seeds > 1)})"
-            lines.append(f"| {set_name} | {_k(d)} | {d['count']} | {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {set_name} | {_k(d)} | {d['count']} | {_label(label, block)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

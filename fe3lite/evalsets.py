@@ -126,7 +126,8 @@ def stress_late(count: int | None = None, config: SimConfig | None = None) -> Ev
 def _multi(name, k, count, config):
     n = _count(name, count, 1000)
     sc = generate("multi", n, seed=MULTI_SEEDS[name], params={"n_intruders": k, "paper": {"side": "both"}})
-    return EvalSet(name, f"multi family, {k} intruders", sc, _base(config).replace(n_intruders=k))
+    return EvalSet(name, "multi family: a paper-family encounter and crossing intruders", sc,
+                   _base(config).replace(n_intruders=k))
 
 
 def multi_k2(count: int | None = None, config: SimConfig | None = None) -> EvalSet:
