@@ -143,14 +143,23 @@ def test_exhaustive_never_picks_an_offset_that_comes_near_any_intruder(k_runs, n
         live = sim.intruders[..., I.arrived] == 0
         return torch.minimum(closest, torch.where(live, d, math.inf).min(1).values)
 
+    first_offset = torch.full((len(es),), math.nan)
+    flipped = torch.zeros(len(es), dtype=torch.bool)
+    mirror0 = sim.state[:, S.mirror].clone()
     while bool(sim.connected.any()):
+        stepped = sim.connected.clone()
+        flipped |= stepped & (sim.state[:, S.mirror] != mirror0)
         sim.step(act)
         closest = track()
+        # the offset is held in the world even where the most urgent intruder changed sides
+        off = sim.state[:, S.offset_deg]
+        first_offset = torch.where(stepped & first_offset.isnan(), off, first_offset)
+        assert torch.equal(off[stepped], first_offset[stepped])
         act = resolver(sim)
     for _ in range(400):
         sim.flyout(max_steps=1)
         closest = track()
-    assert sim.intruders.shape[1] == k
+    assert sim.intruders.shape[1] == k and bool(flipped.any())
     assert (closest[feasible_exists] > R_NMAC).all()
     assert ex.deconflicted[feasible_exists.numpy()].all()
 
