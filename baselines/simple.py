@@ -44,10 +44,9 @@ class DDQN:
     def sim_config_for(self, config):
         """``config`` with this checkpoint's action table (its other settings kept), so that
         its action indices mean the offsets it was trained with; CheckpointError if that is unknown."""
-        from rl.policy import CheckpointError
+        from rl.policy import CheckpointError, check_fits
 
-        if config.obs_dim != self.obs_dim:
-            raise CheckpointError(self._obs_mismatch(config))
+        check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation width
         if config.n_actions == self.n_actions:
             return config
         if self.action_table:
@@ -59,15 +58,8 @@ class DDQN:
                               f"{config.offset_step_deg}), and the checkpoint's run config gives no action table "
                               f"that fits ({self.action_table})")
 
-    def _obs_mismatch(self, config) -> str:
-        return (f"{self.checkpoint}: the network reads {self.obs_dim} observation entries but the simulator gives "
-                f"{config.obs_dim} (SimConfig.obs_intruders={config.obs_intruders}: 10 + 8 per observed neighbour); "
-                f"fly it with obs_intruders={(self.obs_dim - 10) // 8}")
-
     @torch.no_grad()
     def __call__(self, sim) -> torch.Tensor:
-        if sim.obs.shape[1] != self.obs_dim:
-            raise ValueError(self._obs_mismatch(sim.config))
         if sim.n_actions != self.n_actions:     # its indices would mean other heading offsets
             raise ValueError(f"{self.checkpoint}: the network has {self.n_actions} actions, the simulator "
                              f"{sim.n_actions}; build the simulator with DDQN.sim_config_for(config)")

@@ -192,10 +192,9 @@ def test_ddqn_refuses_a_simulator_whose_observation_it_cannot_read():
 
     res = baselines.make("ddqn", checkpoint="models/default.pt")
     cfg = SimConfig(n_intruders=3, obs_intruders=2)
-    with pytest.raises(CheckpointError, match=r"reads 10 observation entries but the simulator gives 26 "
-                                              r"\(SimConfig.obs_intruders=2.*obs_intruders=0$"):
+    with pytest.raises(CheckpointError, match=r"reads 10 observation features \(SimConfig.obs_intruders=0\), "
+                                              r"the simulator gives 26 \(obs_intruders=2\)"):
         res.sim_config_for(cfg)
-    sim = fe3lite.Simulator(2, cfg)
-    with pytest.raises(ValueError, match="reads 10 observation entries"):
-        res(sim)
+    with pytest.raises(CheckpointError, match="reads 10 observation features"):
+        res(fe3lite.Simulator(2, cfg))
     assert res.sim_config_for(evalsets.multi_k4(2).sim_config).obs_dim == 10
