@@ -30,6 +30,7 @@ class DDQN:
         self.checkpoint = os.fspath(checkpoint)
         ck = read_checkpoint(self.checkpoint)
         self.n_actions = ck["net"]["n_actions"]
+        self.obs_dim = ck["net"]["obs_dim"]
         run_cfg = ck.get("run_config")
         sim = run_cfg.get("sim") if isinstance(run_cfg, dict) else None
         # the action table it was trained with (None: the checkpoint does not say)
@@ -43,8 +44,9 @@ class DDQN:
     def sim_config_for(self, config):
         """``config`` with this checkpoint's action table (its other settings kept), so that
         its action indices mean the offsets it was trained with; CheckpointError if that is unknown."""
-        from rl.policy import CheckpointError
+        from rl.policy import CheckpointError, check_fits
 
+        check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation width
         if config.n_actions == self.n_actions:
             return config
         if self.action_table:
