@@ -42,10 +42,14 @@ class DDQN:
         return {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
 
     def sim_config_for(self, config):
-        """``config`` with this checkpoint's action table (its other settings kept), so that
-        its action indices mean the offsets it was trained with; CheckpointError if that is unknown."""
-        from rl.policy import CheckpointError, check_fits
+        """``config`` with this checkpoint's action table and observed neighbours (its other
+        settings kept), so that its action indices mean the offsets it was trained with and it
+        sees the observation it was trained on (``SimConfig.obs_intruders``); CheckpointError
+        if that is unknown."""
+        from rl.policy import CheckpointError, check_fits, obs_intruders_of
 
+        if self.obs_dim is not None and self.obs_dim != config.obs_dim:
+            config = config.replace(obs_intruders=obs_intruders_of(self.obs_dim))
         check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation width
         if config.n_actions == self.n_actions:
             return config

@@ -194,7 +194,7 @@ def test_ddqn_refuses_a_simulator_whose_observation_it_cannot_read():
     cfg = SimConfig(n_intruders=3, obs_intruders=2)
     with pytest.raises(CheckpointError, match=r"reads 10 observation features \(SimConfig.obs_intruders=0\), "
                                               r"the simulator gives 26 \(obs_intruders=2\)"):
-        res.sim_config_for(cfg)
-    with pytest.raises(CheckpointError, match="reads 10 observation features"):
         res(fe3lite.Simulator(2, cfg))
+    # the configuration it is flown in observes what it was trained on
+    assert res.sim_config_for(cfg) == cfg.replace(obs_intruders=0)
     assert res.sim_config_for(evalsets.multi_k4(2).sim_config).obs_dim == 10
