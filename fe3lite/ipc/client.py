@@ -202,7 +202,7 @@ class RemoteSim:
     """A batched simulator served by another process over the FIFO + shared-memory protocol.
 
     Same interface as ``fe3lite.Simulator`` (batch_size, config, device, n_actions, params,
-    state, flags, obs, reset, step, flyout, column, phase/connected/terminated/truncated/reward,
+    state, flags, obs, reset, auto_reset, step, flyout, column, phase/connected/terminated/truncated/reward,
     snapshot/load_snapshot) plus ``ping``, ``close`` and the shared input buffers
     ``action_buffer`` (int64 (B,)), ``scenario_buffer`` (float32 (B, 16)), ``mask_buffer``
     (bool (B,)): a caller that writes its actions straight into ``action_buffer`` saves a copy.
@@ -416,6 +416,11 @@ class RemoteSim:
             self.scenario_buffer.copy_(src)
         self._session.request(T.RESET, P.FLAG_VALIDATE if check else 0)
         return self.obs
+
+    def auto_reset(self, scenarios, *, check: bool = True):
+        """As ``Simulator.auto_reset``, sent as the masked reset ``reset(scenarios, ~connected)``
+        (the protocol's RESET carries a mask), with the same results."""
+        return self.reset(scenarios, ~self.connected, check=check)
 
     def step(self, action: torch.Tensor, *, check: bool = True):
         """As ``Simulator.step``: the indices go into the shared ``action`` buffer (no copy if
