@@ -405,10 +405,6 @@ class RemoteSim:
             check_tensor("mask", mask, dtype=torch.bool, shape=(self.batch_size,), device=self.device)
             self.mask_buffer.copy_(mask)
 
-    def auto_reset(self, scenarios, *, check: bool = True):
-        """``reset(scenarios, ~self.connected)``: every row not connected loads its scenario row."""
-        return self.reset(scenarios, ~self.connected, check=check)
-
     def reset(self, scenarios, mask=None, *, check: bool = True):
         """As ``Simulator.reset``: the rows go into the shared ``scenarios`` buffer, the simulator
         process loads them (validating them first when check is True)."""
