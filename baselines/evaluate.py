@@ -26,7 +26,7 @@ Metrics of one (resolver, set), over the scenarios whose conflict was detected:
 
 Fly-out validity: a fly-out that flew less than the straight distance left at the end of the
 episode (by more than ``FLYOUT_TOLERANCE_M``) would undercount energy, path and
-post-resolution separation. Such episodes are counted in ``flyout_invalid_count`` and left
+post-resolution separation. Such episodes are left
 out of the energy and path statistics, and the exhaustive search never picks one. The
 simulator's arrival rule (docs/spec.md §2: "passed" only once the heading has settled on the
 direct command) makes the count 0 on every evaluation set.
