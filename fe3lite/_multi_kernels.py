@@ -14,11 +14,11 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 
 import taichi as ti
 
-from ._kernels import (INF, N_FLAGS, N_STATE, _direct_command, _move, _own, _turn, cpa_detect, direct_leg, power_w,
-                       rotate, wind_heading, write_obs)
+from ._kernels import (INF, N_FLAGS, N_STATE, _direct_command, _move, _own, _turn, begin_step, count_step,
+                       cpa_detect, direct_leg, end_step, power_w, wind_heading, write_obs)
 from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO, F, I, Phase,
                      S)
-from .params import EPS_V2, OBS_BOUNDS, OFFSET_TABLE, TIME_EPS_S, P
+from .params import EPS_V2, OBS_BOUNDS, TIME_EPS_S, P
 
 vec2 = ti.math.vec2
 f32_1d = ti.types.ndarray(dtype=ti.f32, ndim=1)
@@ -417,65 +417,15 @@ def step_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, in
     for i in range(state.shape[0]):
         if flags[i, F.phase] == Phase.CONNECTED:
             k = ti.cast(action[i], ti.i32)
-            mir = state[i, S.mirror]
-            oc = prm[OFFSET_TABLE + 2 * k]
-            osn = prm[OFFSET_TABLE + 2 * k + 1] * mir
-            u = vec2(state[i, S.route_ux], state[i, S.route_uy])
-            w = vec2(state[i, S.wind_x], state[i, S.wind_y])
-            va = state[i, S.own_airspeed]
-            cmd = wind_heading(rotate(u, oc, osn), w, va)
-            d0 = state[i, S.dist_to_dest_m]
-            _vg0, t_togo0 = direct_leg(state, i)
+            cmd, d0, t_togo0 = begin_step(prm, state, i, k)
             energy, nmac, min_r2, _min_r2_v = advance_multi(prm, state, flags, intr, i, False, cmd, True)
-            d1 = state[i, S.dist_to_dest_m]
-            steps = flags[i, F.steps] + 1
-            flags[i, F.steps] = steps
-            flags[i, F.decisions_total] += 1
-            flags[i, F.last_action] = k
-            state[i, S.offset_deg] = mir * ti.cast(k - prm[P.center_action], ti.f32) * prm[P.offset_step_deg]
-            agent_time = ti.cast(steps, ti.f32) * prm[P.decision_dt]
-            state[i, S.agent_time_s] = agent_time
-            if min_r2 < INF:
-                state[i, S.min_sep_connected_m] = ti.min(state[i, S.min_sep_connected_m], ti.sqrt(min_r2))
+            agent_time = count_step(prm, state, flags, i, k, min_r2)
             finish_detection_multi(prm, state, flags, intr, primary, obs, i)
-            terminated = 0
-            resolved = 0
-            tc_end = state[i, S.time_to_conflict_s]
-            if nmac != 0:
-                terminated = 1
-                tc_end = 0.0
-            elif line_of_sight_clear_multi(prm, state, intr, i):
-                terminated = 1
-                resolved = 1
-            truncated = 0
-            if terminated == 0 and (agent_time >= prm[P.agent_time_limit] - TIME_EPS_S
-                                    or state[i, S.time_s] >= prm[P.sim_time_limit] - TIME_EPS_S):
-                truncated = 1
-            e_unit = prm[P.energy_unit]
-            reward = prm[P.w_energy] * energy / e_unit + prm[P.w_progress] * (d0 - d1) / prm[P.distance_unit]
+            clear = False
+            if nmac == 0:
+                clear = line_of_sight_clear_multi(prm, state, intr, i)
             _vg, t_direct = direct_leg(state, i)
-            if prm[P.w_energy_to_go] != 0.0:
-                reward += prm[P.w_energy_to_go] * state[i, S.own_power_w] * (t_direct - t_togo0) / e_unit
-            extra = 0.0
-            if terminated != 0 or truncated != 0:
-                extra = state[i, S.own_energy_j] + state[i, S.own_power_w] * t_direct - state[i, S.route_energy_j]
-                flags[i, F.phase] = Phase.ENDED
-                state[i, S.end_time_s] = state[i, S.time_s]
-                state[i, S.end_tc_s] = tc_end
-            if terminated != 0:
-                late = 0.0
-                if tc_end < prm[P.late_threshold]:
-                    late = 1.0
-                reward += (prm[P.terminal_base] + prm[P.w_late] * late + prm[P.w_extra_energy] * extra / e_unit
-                           + prm[P.w_nmac] * ti.cast(nmac, ti.f32))
-            state[i, S.step_energy_j] = energy
-            state[i, S.step_progress_m] = d0 - d1
-            state[i, S.extra_energy_j] = extra
-            state[i, S.reward] = reward
-            flags[i, F.terminated] = terminated
-            flags[i, F.truncated] = truncated
-            flags[i, F.resolved] = resolved
-            flags[i, F.nmac] = nmac
+            end_step(prm, state, flags, i, energy, nmac, clear, d0, t_togo0, t_direct, agent_time)
 
 
 @ti.kernel
