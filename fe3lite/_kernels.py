@@ -262,27 +262,12 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
     min_r2 = INF
     for _ in range(n_sub):
         if own_arr == 0:
-            step = step_c
-            step2 = step_c2
-            flown = len_c
-            turned = 0.0
-            if not on_cmd:
-                ho, turned, limited = _turn(ho, cmd_own, cmax, smax, turn_load)
-                if limited:
-                    step = (va_o * ho + w) * dt
-                    step2 = step.dot(step)
-                    flown = ti.sqrt(step2)
-                else:
-                    on_cmd = True
-            po, lo_o, frac, arr = _move(po, lo_o, step, step2, dest_o, own_direct, on_cmd)
-            pw = p_straight
-            if turn_load:
-                pw = power_w(prm, va_o, 0.0, turned / dt)
-            energy += pw * dt * frac
-            path += flown * frac
-            if arr != 0:
-                own_arr = 1
-                state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
+            po, ho, lo_o, on_cmd, d_energy, d_path, arr = own_substep(
+                prm, state, i, po, ho, lo_o, on_cmd, cmd_own, step_c, step_c2, len_c, dest_o, own_direct, w, va_o,
+                p_straight, turn_load, cmax, smax, dt, n)
+            energy += d_energy
+            path += d_path
+            own_arr = arr
         if intr_arr == 0:
             pi, lo_i, _frac_i, intr_arr = _move(pi, lo_i, step_i, step_i2, dest_i, True, True)
         n += 1
@@ -296,24 +281,57 @@ def advance(prm: ti.template(), state: ti.template(), flags: ti.template(), i, o
                     break
         if own_arr != 0 and not stop_on_nmac:
             break
+    state[i, S.intr_x] = pi[0]
+    state[i, S.intr_y] = pi[1]
+    state[i, S.intr_x_lo] = lo_i[0]
+    state[i, S.intr_y_lo] = lo_i[1]
+    flags[i, F.intr_arrived] = intr_arr
+    store_own(state, flags, i, po, ho, lo_o, own_arr, n, dt, energy, path, dest_o)
+    return energy, nmac, min_r2
+
+
+@ti.func
+def own_substep(prm: ti.template(), state: ti.template(), i, po, ho, lo_o, on_cmd, cmd_own, step_c, step_c2, len_c,
+                dest_o, own_direct, w, va_o, p_straight, turn_load, cmax, smax, dt, n):
+    """One substep of the ownship towards the heading command (step_c: the substep's
+    displacement once on it, step_c2 its square, len_c its length); records the arrival time.
+    Returns (position, heading, low-order position, on the command, energy J, path m, arrived)."""
+    step = step_c
+    step2 = step_c2
+    flown = len_c
+    turned = 0.0
+    if not on_cmd:
+        ho, turned, limited = _turn(ho, cmd_own, cmax, smax, turn_load)
+        if limited:
+            step = (va_o * ho + w) * dt
+            step2 = step.dot(step)
+            flown = ti.sqrt(step2)
+        else:
+            on_cmd = True
+    po, lo_o, frac, arr = _move(po, lo_o, step, step2, dest_o, own_direct, on_cmd)
+    pw = p_straight
+    if turn_load:
+        pw = power_w(prm, va_o, 0.0, turned / dt)
+    if arr != 0:
+        state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
+    return po, ho, lo_o, on_cmd, pw * dt * frac, flown * frac, arr
+
+
+@ti.func
+def store_own(state: ti.template(), flags: ti.template(), i, po, ho, lo_o, own_arr, n, dt, energy, path, dest_o):
+    """Write the ownship's state after a decision step's substeps."""
     state[i, S.own_x] = po[0]
     state[i, S.own_y] = po[1]
     state[i, S.own_hx] = ho[0]
     state[i, S.own_hy] = ho[1]
-    state[i, S.intr_x] = pi[0]
-    state[i, S.intr_y] = pi[1]
     state[i, S.own_x_lo] = lo_o[0]
     state[i, S.own_y_lo] = lo_o[1]
-    state[i, S.intr_x_lo] = lo_i[0]
-    state[i, S.intr_y_lo] = lo_i[1]
     flags[i, F.own_arrived] = own_arr
-    flags[i, F.intr_arrived] = intr_arr
     flags[i, F.substeps] = n
     state[i, S.time_s] = ti.cast(n, ti.f32) * dt
     state[i, S.own_energy_j] += energy
     state[i, S.own_path_m] += path
     state[i, S.dist_to_dest_m] = (dest_o - po).norm()
-    return energy, nmac, min_r2
 
 
 @ti.func

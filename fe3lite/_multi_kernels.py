@@ -14,8 +14,8 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 
 import taichi as ti
 
-from ._kernels import (INF, N_FLAGS, N_STATE, _direct_command, _move, _own, _turn, begin_step, count_step,
-                       cpa_detect, direct_leg, end_step, power_w, wind_heading, write_obs)
+from ._kernels import (INF, N_FLAGS, N_STATE, _direct_command, _move, _own, begin_step, count_step, cpa_detect,
+                       direct_leg, end_step, own_substep, power_w, store_own, wind_heading, write_obs)
 from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO, F, I, Phase,
                      S)
 from .params import EPS_V2, OBS_BOUNDS, TIME_EPS_S, P
@@ -97,27 +97,12 @@ def advance_multi(prm: ti.template(), state: ti.template(), flags: ti.template()
     min_r2_v = INF
     for _ in range(n_sub):
         if own_arr == 0:
-            step = step_c
-            step2 = step_c2
-            flown = len_c
-            turned = 0.0
-            if not on_cmd:
-                ho, turned, limited = _turn(ho, cmd_own, cmax, smax, turn_load)
-                if limited:
-                    step = (va_o * ho + w) * dt
-                    step2 = step.dot(step)
-                    flown = ti.sqrt(step2)
-                else:
-                    on_cmd = True
-            po, lo_o, frac, arr = _move(po, lo_o, step, step2, dest_o, own_direct, on_cmd)
-            pw = p_straight
-            if turn_load:
-                pw = power_w(prm, va_o, 0.0, turned / dt)
-            energy += pw * dt * frac
-            path += flown * frac
-            if arr != 0:
-                own_arr = 1
-                state[i, S.arrival_time_s] = (ti.cast(n, ti.f32) + frac) * dt
+            po, ho, lo_o, on_cmd, d_energy, d_path, arr = own_substep(
+                prm, state, i, po, ho, lo_o, on_cmd, cmd_own, step_c, step_c2, len_c, dest_o, own_direct, w, va_o,
+                p_straight, turn_load, cmax, smax, dt, n)
+            energy += d_energy
+            path += d_path
+            own_arr = arr
         n += 1
         for j in range(intr.shape[1]):
             if intr[i, j, I.arrived] == 0.0:
@@ -142,18 +127,7 @@ def advance_multi(prm: ti.template(), state: ti.template(), flags: ti.template()
             break
         if own_arr != 0 and not stop_on_nmac:
             break
-    state[i, S.own_x] = po[0]
-    state[i, S.own_y] = po[1]
-    state[i, S.own_hx] = ho[0]
-    state[i, S.own_hy] = ho[1]
-    state[i, S.own_x_lo] = lo_o[0]
-    state[i, S.own_y_lo] = lo_o[1]
-    flags[i, F.own_arrived] = own_arr
-    flags[i, F.substeps] = n
-    state[i, S.time_s] = ti.cast(n, ti.f32) * dt
-    state[i, S.own_energy_j] += energy
-    state[i, S.own_path_m] += path
-    state[i, S.dist_to_dest_m] = (dest_o - po).norm()
+    store_own(state, flags, i, po, ho, lo_o, own_arr, n, dt, energy, path, dest_o)
     return energy, nmac, min_r2, min_r2_v
 
 
