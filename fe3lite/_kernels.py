@@ -479,9 +479,11 @@ def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.templat
 
 # ------------------------------------------------------------------- kernels --------
 @ti.func
-def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(),
-              src: ti.template(), i):
-    """Load src row i into row i and fly it to the first detection of the conflict."""
+def init_own(prm: ti.template(), state: ti.template(), flags: ti.template(), src: ti.template(), i):
+    """Row i at the start of scenario src[i]: the scenario columns copied in, every other state
+    column and flag (but the decision counter) cleared, the ownship at its start on the crabbed
+    route heading, its power, route energy and the episode statistics' initial values.
+    Returns (route direction u, wind)."""
     for k in ti.static(range(S.cp_y + 1)):
         state[i, k] = src[i, k]
     for k in range(S.cp_y + 1, N_STATE):
@@ -490,20 +492,13 @@ def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), ob
         if k != F.decisions_total:
             flags[i, k] = 0
     po = vec2(src[i, S.own_x0], src[i, S.own_y0])
-    pi = vec2(src[i, S.intr_x0], src[i, S.intr_y0])
     route = vec2(src[i, S.own_xd], src[i, S.own_yd]) - po
     u = route / route.norm()
-    ui = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
-    ui = ui / ui.norm()
     w = vec2(src[i, S.wind_x], src[i, S.wind_y])
     va_o = src[i, S.own_airspeed]
     ho = wind_heading(u, w, va_o)
-    hi = wind_heading(ui, w, src[i, S.intr_airspeed])
     state[i, S.route_ux] = u[0]
     state[i, S.route_uy] = u[1]
-    state[i, S.mirror] = 1.0
-    if ui.dot(vec2(u[1], -u[0])) > 0.0:   # intruder moving to the right: it comes from the left
-        state[i, S.mirror] = -1.0
     p_straight = power_w(prm, va_o, 0.0, 0.0)
     state[i, S.own_power_w] = p_straight
     state[i, S.route_energy_j] = p_straight * route.norm() / (va_o * ho + w).dot(u)
@@ -511,13 +506,7 @@ def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), ob
     state[i, S.own_y] = po[1]
     state[i, S.own_hx] = ho[0]
     state[i, S.own_hy] = ho[1]
-    state[i, S.intr_x] = pi[0]
-    state[i, S.intr_y] = pi[1]
-    state[i, S.intr_hx] = hi[0]
-    state[i, S.intr_hy] = hi[1]
     state[i, S.dist_to_dest_m] = route.norm()
-    route_i = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
-    state[i, S.intr_arrival_time_s] = route_i.norm() / (src[i, S.intr_airspeed] * hi + w).dot(ui)
     state[i, S.min_sep_connected_m] = INF
     state[i, S.min_sep_after_m] = INF
     state[i, S.arrival_time_s] = -1.0
@@ -525,6 +514,27 @@ def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), ob
     state[i, S.connect_time_s] = -1.0
     flags[i, F.phase] = Phase.APPROACH
     flags[i, F.last_action] = -1
+    return u, w
+
+
+@ti.func
+def reset_row(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(),
+              src: ti.template(), i):
+    """Load src row i into row i and fly it to the first detection of the conflict."""
+    u, w = init_own(prm, state, flags, src, i)
+    pi = vec2(src[i, S.intr_x0], src[i, S.intr_y0])
+    ui = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
+    ui = ui / ui.norm()
+    hi = wind_heading(ui, w, src[i, S.intr_airspeed])
+    state[i, S.mirror] = 1.0
+    if ui.dot(vec2(u[1], -u[0])) > 0.0:   # intruder moving to the right: it comes from the left
+        state[i, S.mirror] = -1.0
+    state[i, S.intr_x] = pi[0]
+    state[i, S.intr_y] = pi[1]
+    state[i, S.intr_hx] = hi[0]
+    state[i, S.intr_hy] = hi[1]
+    route_i = vec2(src[i, S.intr_xd], src[i, S.intr_yd]) - pi
+    state[i, S.intr_arrival_time_s] = route_i.norm() / (src[i, S.intr_airspeed] * hi + w).dot(ui)
     # fly the route until the first detection; only the last one's columns and observation
     # are kept, so they are written once, after the loop, from the same state
     while True:

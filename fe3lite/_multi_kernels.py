@@ -14,8 +14,8 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 
 import taichi as ti
 
-from ._kernels import (INF, N_FLAGS, N_STATE, _direct_command, _move, _own, begin_step, count_step, cpa_detect,
-                       direct_leg, end_step, own_substep, power_w, store_own, wind_heading, write_obs)
+from ._kernels import (INF, _direct_command, _move, _own, begin_step, count_step, cpa_detect,
+                       direct_leg, end_step, init_own, own_substep, store_own, wind_heading, write_obs)
 from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO, F, I, Phase,
                      S)
 from .params import EPS_V2, OBS_BOUNDS, TIME_EPS_S, P
@@ -315,19 +315,7 @@ def reset_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, i
     the first detection of a conflict with any intruder."""
     for i in range(state.shape[0]):
         if mask[i]:
-            for k in ti.static(range(S.cp_y + 1)):
-                state[i, k] = src[i, k]
-            for k in range(S.cp_y + 1, N_STATE):
-                state[i, k] = 0.0
-            for k in range(N_FLAGS):
-                if k != F.decisions_total:
-                    flags[i, k] = 0
-            po = vec2(src[i, S.own_x0], src[i, S.own_y0])
-            route = vec2(src[i, S.own_xd], src[i, S.own_yd]) - po
-            u = route / route.norm()
-            w = vec2(src[i, S.wind_x], src[i, S.wind_y])
-            va_o = src[i, S.own_airspeed]
-            ho = wind_heading(u, w, va_o)
+            u, w = init_own(prm, state, flags, src, i)
             for j in range(intr.shape[1]):
                 base = S.intr_x0
                 if j > 0:
@@ -351,25 +339,10 @@ def reset_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, i
                 intr[i, j, I.y_lo] = 0.0
                 intr[i, j, I.arrived] = 0.0
             primary[i] = 0
-            state[i, S.route_ux] = u[0]
-            state[i, S.route_uy] = u[1]
-            p_straight = power_w(prm, va_o, 0.0, 0.0)
-            state[i, S.own_power_w] = p_straight
-            state[i, S.route_energy_j] = p_straight * route.norm() / (va_o * ho + w).dot(u)
-            state[i, S.own_x] = po[0]
-            state[i, S.own_y] = po[1]
-            state[i, S.own_hx] = ho[0]
-            state[i, S.own_hy] = ho[1]
-            state[i, S.dist_to_dest_m] = route.norm()
-            state[i, S.min_sep_connected_m] = INF
-            state[i, S.min_sep_after_m] = INF
-            state[i, S.arrival_time_s] = -1.0
-            state[i, S.end_time_s] = -1.0
-            state[i, S.connect_time_s] = -1.0
-            flags[i, F.phase] = Phase.APPROACH
-            flags[i, F.last_action] = -1
+            # fly the routes until the first detection; the last one's observation is written after the loop
+            conflict, t_cpa, vo, vi = False, 0.0, vec2(0.0, 0.0), vec2(0.0, 0.0)
             while True:
-                conflict, _t, _vo, _vi = detect_multi(prm, state, flags, intr, primary, i)
+                conflict, t_cpa, vo, vi = detect_multi(prm, state, flags, intr, primary, i)
                 if conflict:
                     flags[i, F.phase] = Phase.CONNECTED
                     state[i, S.connect_time_s] = state[i, S.time_s]
@@ -380,7 +353,8 @@ def reset_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, i
                     flags[i, F.phase] = Phase.NO_CONFLICT
                     break
                 advance_multi(prm, state, flags, intr, i, True, vec2(0.0, 0.0), False)
-            finish_detection_multi(prm, state, flags, intr, primary, obs, i)
+            write_obs(prm, state, obs, i, t_cpa, vo, vi)
+            write_neighbours(prm, state, intr, primary, obs, i, vo)
 
 
 @ti.kernel
