@@ -65,8 +65,25 @@ def _range(name, value, lo, hi):
     return (a, b)
 
 
+class _Params:
+    """A generator's parameters: a frozen dataclass, written to and read from scenario files."""
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        if not isinstance(d, dict):
+            raise ScenarioError(f"params must be an object, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ScenarioError(f"params has unknown field(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
 @dataclass(frozen=True)
-class PaperParams:
+class PaperParams(_Params):
     """The memorandum's pairwise family (docs/spec.md §1); the defaults reproduce it exactly.
 
     Ranges are [low, high] pairs drawn uniformly per scenario; equal ends give a constant.
@@ -103,18 +120,6 @@ class PaperParams:
             raise ScenarioError(f"params.wind_speed_m_s={list(self.wind_speed_m_s)} is invalid: the wind must stay "
                                 "below 0.9 x the lowest airspeed")
 
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PaperParams":
-        if not isinstance(d, dict):
-            raise ScenarioError(f"params must be an object, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ScenarioError(f"params has unknown field(s) {unknown}; known: {sorted(known)}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
 def _ground_speed(airspeed, course_u, wind):
@@ -181,7 +186,7 @@ def generate_paper(count: int, seed: int = 0, params: PaperParams | None = None,
 
 
 @dataclass(frozen=True)
-class MultiParams:
+class MultiParams(_Params):
     """Random K-intruder encounters converging on the ownship's route (docs/spec.md §7.1).
 
     Intruder 0 and the ownship are the memorandum's pairwise encounter (``paper``: the fields
@@ -220,21 +225,6 @@ class MultiParams:
     @property
     def pairwise(self) -> PaperParams:
         return PaperParams.from_dict(self.paper)
-
-    def to_dict(self) -> dict:
-        return {"n_intruders": self.n_intruders, "crossing_distance_m": list(self.crossing_distance_m),
-                "time_offset_s": list(self.time_offset_s), "intruder_side": self.intruder_side,
-                "paper": dict(self.paper)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "MultiParams":
-        if not isinstance(d, dict):
-            raise ScenarioError(f"params must be an object, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ScenarioError(f"params has unknown field(s) {unknown}; known: {sorted(known)}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
 def _intruder_seed(seed: int, j: int) -> int:
