@@ -31,6 +31,7 @@ class DDQN:
         ck = read_checkpoint(self.checkpoint)
         self.n_actions = ck["net"]["n_actions"]
         self.obs_dim = ck["net"]["obs_dim"]
+        self.obs_ownship = bool(ck["net"].get("obs_ownship", False))
         run_cfg = ck.get("run_config")
         sim = run_cfg.get("sim") if isinstance(run_cfg, dict) else None
         # the action table it was trained with (None: the checkpoint does not say)
@@ -42,15 +43,18 @@ class DDQN:
         return {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
 
     def sim_config_for(self, config):
-        """``config`` with this checkpoint's action table and observed neighbours (its other
-        settings kept), so that its action indices mean the offsets it was trained with and it
-        sees the observation it was trained on (``SimConfig.obs_intruders``); CheckpointError
+        """``config`` with this checkpoint's action table, ownship block and observed neighbours
+        (its other settings kept), so that its action indices mean the offsets it was trained
+        with and it sees the observation it was trained on (``SimConfig.obs_ownship``,
+        ``obs_intruders``); CheckpointError
         if that is unknown."""
         from rl.policy import CheckpointError, check_fits, obs_intruders_of
 
-        if self.obs_dim is not None and self.obs_dim != config.obs_dim:
-            config = config.replace(obs_intruders=obs_intruders_of(self.obs_dim))
-        check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation width
+        if self.obs_dim is not None and (self.obs_dim, self.obs_ownship) != (config.obs_dim, config.obs_ownship):
+            config = config.replace(obs_ownship=self.obs_ownship,
+                                    obs_intruders=obs_intruders_of(self.obs_dim, self.obs_ownship))
+        net = {"obs_dim": self.obs_dim, "obs_ownship": self.obs_ownship}
+        check_fits(net, config, self.checkpoint)     # its observation
         if config.n_actions == self.n_actions:
             return config
         if self.action_table:

@@ -13,13 +13,14 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 
 import taichi as ti
 
-from .layout import FLAGS, OBS, STATE, F, Phase, S
+from .layout import FLAGS, OBS, OBS_OWN, STATE, F, Phase, S
 from .params import EPS_DIST_M, EPS_V2, OBS_BOUNDS, OFFSET_TABLE, TIME_EPS_S, P
 from .power import DRAG_PASSES, NEWTON_ITERATIONS
 
 vec2 = ti.math.vec2
 INF = ti.math.inf
 N_OBS = len(OBS)
+N_OWN = len(OBS_OWN)
 N_STATE = len(STATE)
 N_FLAGS = len(FLAGS)
 
@@ -387,7 +388,16 @@ def line_of_sight_clear(prm: ti.template(), state: ti.template(), flags: ti.temp
 @ti.func
 def _clear_on_direct_leg(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi, vo, t_own):
     """line_of_sight_clear given the ownship's direct leg (vo, t_own) = direct_leg(state, i)."""
-    clear = True
+    rr = prm[P.resolve_radius]
+    return direct_miss2(prm, state, flags, i, vi, vo, t_own) >= rr * rr
+
+
+@ti.func
+def direct_miss2(prm: ti.template(), state: ti.template(), flags: ti.template(), i, vi, vo, t_own):
+    """Squared predicted minimum horizontal distance to the intruder on the ownship's direct leg
+    (vo, t_own), until it arrives or the intruder leaves; INF where they can no longer meet
+    (the intruder has left, or the vertical gap is at least the NMAC height)."""
+    miss2 = INF
     vertical = ti.abs(state[i, S.intr_alt] - state[i, S.own_alt]) < prm[P.nmac_height]
     if flags[i, F.intr_arrived] == 0 and vertical:
         po, _ = _own(state, i)
@@ -400,15 +410,16 @@ def _clear_on_direct_leg(prm: ti.template(), state: ti.template(), flags: ti.tem
         if vv > EPS_V2:
             ts = ti.min(ti.max(-r.dot(v) / vv, 0.0), horizon)
         m = r + v * ts
-        rr = prm[P.resolve_radius]
-        clear = m.dot(m) >= rr * rr
-    return clear
+        miss2 = m.dot(m)
+    return miss2
 
 
 @ti.func
-def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t_cpa, vo, vi):
+def write_obs(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i, t_cpa, vo,
+              vi):
     """Table-2 observation of row i in the route frame, mirrored for left encounters, scaled
-    by the configured bounds (params.OBS_BOUNDS)."""
+    by the configured bounds (params.OBS_BOUNDS); with ``obs_ownship`` then the ownship's
+    block (layout.OBS_OWN)."""
     u = vec2(state[i, S.route_ux], state[i, S.route_uy])
     n = vec2(u[1], -u[0])
     mir = state[i, S.mirror]
@@ -432,6 +443,13 @@ def write_obs(prm: ti.template(), state: ti.template(), obs: ti.template(), i, t
         lo = prm[OBS_BOUNDS + 2 * k]
         x = 2.0 * (feats[k] - lo) / (prm[OBS_BOUNDS + 2 * k + 1] - lo) - 1.0
         obs[i, k] = ti.min(ti.max(x, -1.0), 1.0)
+    if prm[P.obs_ownship] != 0.0:
+        vd, t_own = direct_leg(state, i)
+        own = ti.Vector([mir * state[i, S.offset_deg], ti.sqrt(direct_miss2(prm, state, flags, i, vi, vd, t_own))])
+        for k in ti.static(range(N_OWN)):
+            lo = OBS_OWN.columns[k].low
+            x = 2.0 * (own[k] - lo) / (OBS_OWN.columns[k].high - lo) - 1.0
+            obs[i, N_OBS + k] = ti.min(ti.max(x, -1.0), 1.0)
 
 
 @ti.func
@@ -473,7 +491,7 @@ def _conflict_now(prm: ti.template(), state: ti.template(), flags: ti.template()
 @ti.func
 def finish_detection(prm: ti.template(), state: ti.template(), flags: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_row(prm, state, flags, i)
-    write_obs(prm, state, obs, i, t_cpa, vo, vi)
+    write_obs(prm, state, flags, obs, i, t_cpa, vo, vi)
     return conflict, vi
 
 

@@ -16,7 +16,7 @@ import taichi as ti
 
 from ._kernels import (INF, _direct_command, _move, _own, begin_step, count_step, cpa_detect,
                        direct_leg, end_step, init_own, own_substep, store_own, wind_heading, write_obs)
-from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO, F, I, Phase,
+from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, OBS_OWN, SCENARIO, F, I, Phase,
                      S)
 from .params import EPS_V2, OBS_BOUNDS, TIME_EPS_S, P
 
@@ -30,6 +30,7 @@ i32_2d = ti.types.ndarray(dtype=ti.i32, ndim=2)
 N_ISC = len(INTRUDER_SCENARIO)
 N_SCEN = len(SCENARIO)
 N_NB = len(OBS_NEIGHBOUR)
+N_OWN = len(OBS_OWN)
 # parameter-vector index of the (low) bound of each neighbour column; -1: fixed [0, 1]
 NB_BOUND = tuple(-1 if not name else OBS_BOUNDS + 2 * OBS.index(name) for name in NEIGHBOUR_BOUND_OF)
 
@@ -216,10 +217,12 @@ def detect_multi(prm: ti.template(), state: ti.template(), flags: ti.template(),
 @ti.func
 def write_neighbours(prm: ti.template(), state: ti.template(), intr: ti.template(), primary: ti.template(),
                      obs: ti.template(), i, vo):
-    """The blocks of the observed neighbours after the 10 Table-2 features: the nearest
+    """The blocks of the observed neighbours after the 10 Table-2 features (and the ownship's
+    block with ``obs_ownship``): the nearest
     intruders present other than the primary, nearest first (ties: lower index), in the
     primary's route frame and mirroring (docs/spec.md §7.3)."""
-    n_obs = (obs.shape[1] - OBS_DIM) // N_NB
+    first = OBS_DIM + ti.cast(prm[P.obs_ownship] != 0.0, ti.i32) * N_OWN    # after the ownship's block
+    n_obs = (obs.shape[1] - first) // N_NB
     u = vec2(state[i, S.route_ux], state[i, S.route_uy])
     nrm = vec2(u[1], -u[0])
     mir = state[i, S.mirror]
@@ -236,7 +239,7 @@ def write_neighbours(prm: ti.template(), state: ti.template(), intr: ti.template
             if j != primary[i] and intr[i, j, I.arrived] == 0.0 and after_prev and r < pick_r:
                 pick = j
                 pick_r = r
-        base = OBS_DIM + s * N_NB
+        base = first + s * N_NB
         if pick < 0:
             obs[i, base] = -1.0
             for k in ti.static(range(1, N_NB)):
@@ -269,7 +272,7 @@ def write_neighbours(prm: ti.template(), state: ti.template(), intr: ti.template
 def finish_detection_multi(prm: ti.template(), state: ti.template(), flags: ti.template(), intr: ti.template(),
                            primary: ti.template(), obs: ti.template(), i):
     conflict, t_cpa, vo, vi = detect_multi(prm, state, flags, intr, primary, i)
-    write_obs(prm, state, obs, i, t_cpa, vo, vi)
+    write_obs(prm, state, flags, obs, i, t_cpa, vo, vi)
     write_neighbours(prm, state, intr, primary, obs, i, vo)
     return conflict
 
@@ -353,7 +356,7 @@ def reset_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, i
                     flags[i, F.phase] = Phase.NO_CONFLICT
                     break
                 advance_multi(prm, state, flags, intr, i, True, vec2(0.0, 0.0), False)
-            write_obs(prm, state, obs, i, t_cpa, vo, vi)
+            write_obs(prm, state, flags, obs, i, t_cpa, vo, vi)
             write_neighbours(prm, state, intr, primary, obs, i, vo)
 
 

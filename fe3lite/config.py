@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from . import units
-from .layout import INTRUDER_SCENARIO, MAX_INTRUDERS, OBS, OBS_DIM, OBS_NEIGHBOUR, SCENARIO
+from .layout import INTRUDER_SCENARIO, MAX_INTRUDERS, OBS, OBS_DIM, OBS_NEIGHBOUR, OBS_OWN, SCENARIO
 
 
 class ConfigError(ValueError):
@@ -164,6 +164,9 @@ class SimConfig:
     # nearest other intruders the observation carries besides the most urgent one
     n_intruders: int = 1
     obs_intruders: int = 0
+    # the ownship's own block after the Table-2 features (layout.OBS_OWN, docs/spec.md §4.1): the
+    # heading offset it holds and the direct leg's miss distance; off in the memorandum's observation
+    obs_ownship: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "obs_bounds", _obs_bounds(self.obs_bounds))
@@ -174,6 +177,7 @@ class SimConfig:
         _check(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INTRUDERS,
                "SimConfig.obs_intruders", v, f"an int in 0..{MAX_INTRUDERS - 1} (blocks beyond the other "
                "intruders present are marked absent)")
+        _check(isinstance(self.obs_ownship, bool), "SimConfig.obs_ownship", self.obs_ownship, "true or false")
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")
@@ -220,9 +224,10 @@ class SimConfig:
 
     @property
     def obs_dim(self) -> int:
-        """Observation width: the 10 Table-2 features of the most urgent intruder, plus
-        ``len(layout.OBS_NEIGHBOUR)`` per observed neighbour."""
-        return OBS_DIM + self.obs_intruders * len(OBS_NEIGHBOUR)
+        """Observation width: the 10 Table-2 features of the most urgent intruder, the ownship's
+        ``len(layout.OBS_OWN)`` with ``obs_ownship``, plus ``len(layout.OBS_NEIGHBOUR)`` per
+        observed neighbour."""
+        return OBS_DIM + self.obs_ownship * len(OBS_OWN) + self.obs_intruders * len(OBS_NEIGHBOUR)
 
     @property
     def scenario_columns(self) -> int:

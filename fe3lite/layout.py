@@ -201,10 +201,20 @@ OBS = Layout([
 ])
 OBS_DIM = len(OBS)
 
+# the ownship's own block, after the Table-2 features when ``SimConfig.obs_ownship`` is set
+# (docs/spec.md §4.1): what the Table-2 features leave out, the heading it holds and how far
+# the direct leg to its destination is from clearing the intruder (the resolution test, §3)
+OBS_OWN = Layout([
+    ObsColumn("own_offset", "deg", -45.0, 45.0, "course offset from the route commanded at the last decision (0 before the first), mirrored"),
+    ObsColumn("direct_miss", "m", 0.0, 1000.0, "predicted minimum horizontal distance to the intruder flying direct to the destination from here"),
+])
 
-def obs_markdown() -> str:
+
+def obs_markdown(layout=None) -> str:
+    layout = OBS if layout is None else layout
+    first = 0 if layout is OBS else OBS_DIM
     lines = ["| # | name | unit | bound | meaning |", "|---|---|---|---|---|"]
-    for i, c in enumerate(OBS.columns):
+    for i, c in enumerate(layout.columns, start=first):
         lines.append(f"| {i} | `{c.name}` | {c.unit} | [{c.low:g}, {c.high:g}] | {c.doc} |")
     return "\n".join(lines)
 
@@ -225,6 +235,8 @@ def tables_markdown() -> str:
         f"#### `flags`: int32, (B, {len(FLAGS)})\n\n" + FLAGS.markdown(),
         "#### Phases (`flags[:, phase]`, `layout.Phase`)\n\n" + phase_markdown(),
         f"#### `obs`: float32, (B, {OBS_DIM}), each scaled to [-1, 1] by its bound and clipped\n\n" + obs_markdown(),
+        f"#### The ownship's block (`SimConfig.obs_ownship`): `obs` columns {OBS_DIM}..{OBS_DIM + len(OBS_OWN) - 1}, "
+        "fixed bounds\n\n" + obs_markdown(OBS_OWN),
         _multi_tables_markdown(),
     ])
 

@@ -24,6 +24,8 @@ PARAMS = Layout([
         # reward
         "w_energy", "w_progress", "terminal_base", "w_late", "late_threshold", "w_extra_energy",
         "w_nmac", "energy_unit", "distance_unit", "w_energy_to_go",
+        # observation
+        "obs_ownship",
     )
 ])
 P = PARAMS.idx
@@ -76,6 +78,7 @@ def pack(cfg: SimConfig) -> np.ndarray:
         "w_late": rc.w_late, "late_threshold": rc.late_threshold_s, "w_extra_energy": rc.w_extra_energy,
         "w_nmac": rc.w_nmac, "energy_unit": rc.energy_unit_j, "distance_unit": rc.distance_unit_m,
         "w_energy_to_go": rc.w_energy_to_go,
+        "obs_ownship": float(cfg.obs_ownship),
     }
     out = np.zeros(N_PARAMS, dtype=np.float64)
     for name, v in values.items():

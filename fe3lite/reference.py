@@ -546,6 +546,9 @@ class ReferenceSim:
         if self.config.multi:
             raise ValueError(f"config: SimConfig.n_intruders={self.config.n_intruders}: the NumPy twin models "
                              "pairwise scenarios only (n_intruders=1, obs_intruders=0)")
+        if self.config.obs_ownship:
+            raise ValueError("config: SimConfig.obs_ownship=True: the NumPy twin writes the Table-2 observation "
+                             "only (obs_ownship=False)")
         self.batch_size = batch_size
         self.params = pack(self.config)
         self.n_actions = self.config.n_actions

@@ -48,7 +48,7 @@ from gymnasium.vector.utils import batch_space
 
 from fe3lite import OBS, OBS_DIM, PaperParams, Phase, ScenarioSet, SimConfig, Simulator, generate
 from fe3lite.gym_ids import ENV_ID, MULTI_ENV_ID  # registered with Gymnasium on ``import fe3lite``
-from fe3lite.layout import FLAGS, NEIGHBOUR_BOUND_OF, OBS_NEIGHBOUR, STATE
+from fe3lite.layout import FLAGS, NEIGHBOUR_BOUND_OF, OBS_NEIGHBOUR, OBS_OWN, STATE
 from fe3lite.scenarios import GENERATORS, MultiParams
 
 from .schedule import Schedule
@@ -81,28 +81,31 @@ _OPTIONS = ("index",)
 
 def obs_bounds(config: SimConfig | None = None, obs_dim: int | None = None):
     """(low, high) float64 arrays of every observation column of ``config`` (default
-    ``SimConfig()``): the ``layout.OBS`` columns with ``config.obs_bounds`` applied, then one
-    ``layout.OBS_NEIGHBOUR`` block per observed neighbour; ``obs_dim`` (default
-    ``config.obs_dim``) sets the number of blocks."""
+    ``SimConfig()``): the ``layout.OBS`` columns with ``config.obs_bounds`` applied, the
+    ``layout.OBS_OWN`` block with ``config.obs_ownship``, then one ``layout.OBS_NEIGHBOUR``
+    block per observed neighbour; ``obs_dim`` (default ``config.obs_dim``) sets the number of blocks."""
     config = config or SimConfig()
     obs_dim = config.obs_dim if obs_dim is None else obs_dim
     own = config.observation_bounds()
     by_name = dict(zip(OBS.names, own))
     block = [(0.0, 1.0) if not name else by_name[name] for name in NEIGHBOUR_BOUND_OF]
-    bounds = own + block * ((obs_dim - OBS_DIM) // len(OBS_NEIGHBOUR))
+    ship = [(c.low, c.high) for c in OBS_OWN.columns] if config.obs_ownship else []
+    bounds = own + ship + block * ((obs_dim - OBS_DIM - len(ship)) // len(OBS_NEIGHBOUR))
     return np.array([b[0] for b in bounds], dtype=np.float64), np.array([b[1] for b in bounds], dtype=np.float64)
 
 
 def obs_to_si(obs, config: SimConfig | None = None) -> np.ndarray:
-    """Undo the [-1, 1] scaling of observations (..., 10 + 8 k): SI values in the units of
-    ``fe3lite.layout.OBS`` and ``layout.OBS_NEIGHBOUR`` (s, m, m/s), with the bounds of
-    ``config`` (default ``SimConfig()``; given, the width must be ``config.obs_dim``). Clipped
-    values stay at their bound."""
+    """Undo the [-1, 1] scaling of observations (..., 10 [+ 2] + 8 k): SI values in the units of
+    ``fe3lite.layout.OBS``, ``layout.OBS_OWN`` and ``layout.OBS_NEIGHBOUR`` (s, m, m/s, deg), with
+    the bounds of ``config`` (default ``SimConfig()``; given, the width must be ``config.obs_dim``).
+    Clipped values stay at their bound."""
     obs = np.asarray(obs, dtype=np.float64)
     d = obs.shape[-1] if obs.ndim else 0
     nb = len(OBS_NEIGHBOUR)
-    want = f"{config.obs_dim} (SimConfig.obs_intruders={config.obs_intruders})" if config else f"{OBS_DIM} + {nb} k"
-    if d < OBS_DIM or (d - OBS_DIM) % nb or (config is not None and d != config.obs_dim):
+    first = OBS_DIM + (len(OBS_OWN) if config is not None and config.obs_ownship else 0)
+    want = (f"{config.obs_dim} (SimConfig.obs_ownship={config.obs_ownship}, obs_intruders={config.obs_intruders})"
+            if config else f"{OBS_DIM} + {nb} k")
+    if d < first or (d - first) % nb or (config is not None and d != config.obs_dim):
         raise ValueError(f"obs: shape is {obs.shape}, expected (..., {want})")
     lo, hi = obs_bounds(config, d)
     return lo + (obs + 1.0) * 0.5 * (hi - lo)

@@ -5,8 +5,8 @@ Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the train
 
     {"format": "fe3lite.ddqn", "version": 1,
      "net": {"obs_dim": 10, "n_actions": 91, "hidden": [64, 64, 64], "activation": "leaky_relu",
-             "dueling": False},           # optional; absent means False
-     # obs_dim: SimConfig.obs_dim of its simulator, 10 + 8 x obs_intruders
+             "dueling": False, "obs_ownship": False},   # both optional; absent means False
+     # obs_dim: SimConfig.obs_dim of its simulator, 10 (+ 2 with obs_ownship) + 8 x obs_intruders
      "qnet": <state_dict>,
      "run_config": <TrainConfig.to_dict(), the simulator config under "sim">,
      "progress": {"epoch": int, "transitions": int, "updates": int}}   # best.pt: also "best": True
@@ -17,7 +17,8 @@ Checkpoint (``torch.save`` dict, written atomically). Every checkpoint the train
 (``{"torch": ..., "cuda": [...]}``). ``save_checkpoint`` writes the minimal form (format,
 version, net, qnet, plus any extra keys given). Only "format", "version", "net" and "qnet"
 are needed to act. A network reads observations of one width: a simulator whose
-``config.obs_dim`` differs (another ``obs_intruders``) is refused (``GreedyPolicy``,
+``config.obs_dim`` or ``obs_ownship`` differs (another ``obs_intruders``, or the ownship's block
+with or without) is refused (``GreedyPolicy``,
 ``check_fits``); the number of intruders itself may differ.
 """
 
@@ -69,23 +70,31 @@ def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), acti
     return nn.Sequential(*layers)
 
 
-def obs_intruders_of(obs_dim: int) -> int:
-    """The ``SimConfig.obs_intruders`` whose observation has ``obs_dim`` features."""
-    from fe3lite.layout import OBS_DIM, OBS_NEIGHBOUR
+def obs_intruders_of(obs_dim: int, obs_ownship: bool = False) -> int:
+    """The ``SimConfig.obs_intruders`` whose observation has ``obs_dim`` features (with the
+    ownship's block when ``obs_ownship``)."""
+    from fe3lite.layout import OBS_DIM, OBS_NEIGHBOUR, OBS_OWN
 
-    return (obs_dim - OBS_DIM) // len(OBS_NEIGHBOUR)
+    return (obs_dim - OBS_DIM - obs_ownship * len(OBS_OWN)) // len(OBS_NEIGHBOUR)
 
 
-def fit_error(source, net_obs_dim: int, sim_obs_dim: int) -> str:
-    return (f"{source}: the network reads {net_obs_dim} observation features (SimConfig.obs_intruders="
-            f"{obs_intruders_of(net_obs_dim)}), the simulator gives {sim_obs_dim} (obs_intruders="
-            f"{obs_intruders_of(sim_obs_dim)}): fly it with SimConfig(obs_intruders={obs_intruders_of(net_obs_dim)})")
+def _obs_fields(obs_dim: int, obs_ownship: bool) -> str:
+    return f"obs_ownship={obs_ownship}, obs_intruders={obs_intruders_of(obs_dim, obs_ownship)}"
+
+
+def fit_error(source, net_obs_dim: int, sim_obs_dim: int, net_ownship: bool = False,
+              sim_ownship: bool = False) -> str:
+    mine = _obs_fields(net_obs_dim, net_ownship)
+    return (f"{source}: the network reads {net_obs_dim} observation features (SimConfig {mine}), the simulator "
+            f"gives {sim_obs_dim} ({_obs_fields(sim_obs_dim, sim_ownship)}): fly it with SimConfig({mine})")
 
 
 def check_fits(net: dict, config, path="checkpoint"):
-    """Refuse a checkpoint's "net" whose observation width is not ``config.obs_dim``."""
-    if net["obs_dim"] != config.obs_dim:
-        raise CheckpointError(fit_error(path, net["obs_dim"], config.obs_dim))
+    """Refuse a checkpoint's "net" whose observation is not ``config``'s (width ``obs_dim``,
+    and the ownship's block ``obs_ownship``)."""
+    own = bool(net.get("obs_ownship", False))
+    if net["obs_dim"] != config.obs_dim or own != config.obs_ownship:
+        raise CheckpointError(fit_error(path, net["obs_dim"], config.obs_dim, own, config.obs_ownship))
 
 
 class GreedyPolicy:
@@ -142,7 +151,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
 
 def check_net_spec(net, path="checkpoint"):
     """Refuse a "net" entry that does not describe a Q-network this simulator can feed."""
-    from fe3lite.layout import MAX_INTRUDERS, OBS_DIM, OBS_NEIGHBOUR
+    from fe3lite.layout import MAX_INTRUDERS, OBS_DIM, OBS_NEIGHBOUR, OBS_OWN
     from fe3lite.params import MAX_ACTIONS
 
     if not isinstance(net, dict):
@@ -151,11 +160,15 @@ def check_net_spec(net, path="checkpoint"):
     if missing:
         raise CheckpointError(f"{path}: net metadata lacks {missing} (needs {NET_KEYS})")
     hidden, n = net["hidden"], net["n_actions"]
-    d, nb = net["obs_dim"], len(OBS_NEIGHBOUR)
-    if (not isinstance(d, int) or isinstance(d, bool) or d < OBS_DIM or (d - OBS_DIM) % nb
-            or (d - OBS_DIM) // nb >= MAX_INTRUDERS):
-        raise CheckpointError(f"{path}: net obs_dim={d!r} is invalid: the simulator's observation has "
-                              f"{OBS_DIM} + {nb} x obs_intruders entries (obs_intruders in 0..{MAX_INTRUDERS - 1})")
+    own = net.get("obs_ownship", False)
+    if not isinstance(own, bool):
+        raise CheckpointError(f"{path}: net obs_ownship={own!r} is invalid: must be true or false")
+    d, nb, first = net["obs_dim"], len(OBS_NEIGHBOUR), OBS_DIM + own * len(OBS_OWN)
+    if (not isinstance(d, int) or isinstance(d, bool) or d < first or (d - first) % nb
+            or (d - first) // nb >= MAX_INTRUDERS):
+        raise CheckpointError(f"{path}: net obs_dim={d!r} is invalid: with obs_ownship={own} the simulator's "
+                              f"observation has {first} + {nb} x obs_intruders entries (obs_intruders in "
+                              f"0..{MAX_INTRUDERS - 1})")
     if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_ACTIONS:
         raise CheckpointError(f"{path}: net n_actions={n!r} is invalid: must be an int in 1..{MAX_ACTIONS}")
     if (not isinstance(hidden, (list, tuple)) or not hidden

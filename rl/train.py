@@ -69,7 +69,7 @@ def epsilon_at(cfg: TrainConfig, transitions: int) -> float:
 
 def net_spec(cfg: TrainConfig, n_actions: int) -> dict:
     return {"obs_dim": cfg.sim.obs_dim, "n_actions": n_actions, "hidden": list(cfg.hidden),
-            "activation": cfg.activation, "dueling": cfg.dueling}
+            "activation": cfg.activation, "dueling": cfg.dueling, "obs_ownship": cfg.sim.obs_ownship}
 
 
 def _device(cfg: TrainConfig) -> torch.device:

@@ -86,7 +86,7 @@ def test_an_evaluation_where_nothing_resolves_still_writes_eval_json(evaluate_py
 
 # ------------------------------------------------------------------ checkpoints ---
 @pytest.mark.parametrize("net, message", [
-    ({**NET, "obs_dim": 12}, "net obs_dim=12 is invalid: the simulator's observation has 10 "),
+    ({**NET, "obs_dim": 12}, "net obs_dim=12 is invalid: with obs_ownship=False the simulator's observation has 10 "),
     ({**NET, "obs_dim": 18 + 8 * 63}, "net obs_dim=522 is invalid: "),
     ({k: v for k, v in NET.items() if k != "activation"}, "net metadata lacks ['activation']"),
     ("leaky_relu", "field 'net' must be a dict"),

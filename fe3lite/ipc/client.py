@@ -230,6 +230,9 @@ class RemoteSim:
             raise ValueError(f"config: SimConfig.n_intruders={self.config.n_intruders}, obs_intruders="
                              f"{self.config.obs_intruders}: the process-separated mode serves pairwise scenarios only "
                              "(n_intruders=1, obs_intruders=0); use the in-process simulator")
+        if self.config.obs_ownship:
+            raise ValueError("config: SimConfig.obs_ownship=True: the process-separated mode serves the Table-2 "
+                             "observation only (obs_ownship=False); use the in-process simulator")
         for name, v in (("timeout_s", timeout_s), ("reply_timeout_s", reply_timeout_s),
                         ("start_timeout_s", start_timeout_s)):
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:

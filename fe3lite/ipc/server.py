@@ -265,6 +265,9 @@ class Server:
         if config.multi:
             raise _Refuse(f"config: SimConfig.n_intruders={config.n_intruders}, obs_intruders={config.obs_intruders}: "
                           "the process-separated mode serves pairwise scenarios only (n_intruders=1, obs_intruders=0)")
+        if config.obs_ownship:
+            raise _Refuse("config: SimConfig.obs_ownship=True: the process-separated mode serves the Table-2 "
+                          "observation only (obs_ownship=False)")
         table = P.buffer_table(batch_size)
         theirs = P.parse_layout(fields, "HELLO")
         ours = P.parse_layout(P.layout_fields(table), "server")
