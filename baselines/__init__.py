@@ -10,24 +10,28 @@ loop over scenarios). Each has a ``name`` and ``describe()`` (its settings, for 
 | ``mvp``      | Modified Voltage Potential, heading-only, ownship-only (``baselines.mvp``) |
 | ``exhaustive`` | best constant offset by batched search of all 91 (``baselines.exhaustive``) |
 | ``optimal``  | best single turn, 0.5 deg offsets, switch time in 0.1 s steps: the physical-limit reference (``baselines.optimal``) |
-| ``ddqn``     | greedy policy of a trained checkpoint (``rl.policy``)                     |
+| ``ddqn``     | greedy policy of a trained checkpoint (``rl.policy``); ``ddqn:shield=on``: among the courses the geometric shield leaves (``baselines.shield``) |
 
 ``make("mvp:margin=1.1,quantise=nearest")`` builds a resolver from a spec string (the CLI's
 form): a name, optionally followed by ``:`` and comma-separated ``field=value`` settings of
-its config dataclass; ``make("ddqn", checkpoint=path)`` for a checkpoint.
+its config dataclass; ``make("ddqn", checkpoint=path)`` for a checkpoint, and
+``make("ddqn:shield=on,horizon_s=90", checkpoint=path)`` for it shielded (``ShieldConfig`` fields).
 """
 
 import dataclasses
+from types import SimpleNamespace
 
 from fe3lite.config import ConfigError
 
 from .exhaustive import Exhaustive, ExhaustiveConfig
 from .mvp import MVP, MVPConfig
 from .optimal import Optimal, OptimalConfig
+from .shield import ShieldConfig
 from .simple import DDQN, NoResolution
 
 RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "ddqn")
-_CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig), "optimal": (Optimal, OptimalConfig)}
+_CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig), "optimal": (Optimal, OptimalConfig),
+            "ddqn": (DDQN, ShieldConfig)}
 
 
 def _parse_value(field, text):
@@ -54,6 +58,8 @@ def parse_spec(spec: str):
         if name not in _CONFIGS:
             raise ValueError(f"resolver {name!r} takes no settings (got {rest!r})")
         fields = {f.name: f for f in dataclasses.fields(_CONFIGS[name][1])}
+        if name == "ddqn":      # the shield's switch besides its ShieldConfig fields
+            fields["shield"] = SimpleNamespace(name="shield", type=str)
         for item in rest.split(","):
             key, eq, val = item.partition("=")
             if not eq or key not in fields:
@@ -71,7 +77,15 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
     if name == "ddqn":
         if checkpoint is None:
             raise ValueError("resolver 'ddqn' needs checkpoint=<path to a rl.policy checkpoint>")
-        return DDQN(checkpoint, device=device)
+        shield = settings.pop("shield", "off")
+        if shield not in ("on", "off"):
+            raise ValueError(f"resolver setting shield={shield!r} is invalid: must be 'on' or 'off'")
+        if settings and shield == "off":
+            raise ValueError(f"resolver settings {sorted(settings)} need shield=on")
+        try:
+            return DDQN(checkpoint, device=device, shield=ShieldConfig(**settings) if shield == "on" else None)
+        except TypeError as e:
+            raise ConfigError(f"ShieldConfig: {e}") from None
     cls, cfg_cls = _CONFIGS[name]
     try:
         return cls(cfg_cls(**settings))
@@ -80,5 +94,5 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
 
 
 __all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NoResolution", "Optimal",
-           "OptimalConfig", "make",
+           "OptimalConfig", "ShieldConfig", "make",
            "parse_spec"]

@@ -1,5 +1,6 @@
 """The two resolvers that need no search: fly the route, and a trained DDQN checkpoint."""
 
+import dataclasses
 import os
 
 import torch
@@ -20,11 +21,13 @@ class NoResolution:
 
 
 class DDQN:
-    """Greedy policy of a trained DDQN checkpoint (``rl.policy.load_policy``), on ``sim.obs``."""
+    """Greedy policy of a trained DDQN checkpoint (``rl.policy.load_policy``), on ``sim.obs``;
+    with ``shield`` (a ``baselines.shield.ShieldConfig``) the greedy choice among the courses
+    the geometric shield leaves (``ddqn:shield=on`` in a spec)."""
 
     name = "ddqn"
 
-    def __init__(self, checkpoint, device="cpu"):
+    def __init__(self, checkpoint, device="cpu", shield=None):
         from rl.policy import load_policy, read_checkpoint   # the agent is imported only when asked for
 
         self.checkpoint = os.fspath(checkpoint)
@@ -38,9 +41,13 @@ class DDQN:
         table = {k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim} if isinstance(sim, dict) else {}
         self.action_table = table or None
         self.policy = load_policy(self.checkpoint, device=device)
+        self.shield = shield        # a baselines.shield.ShieldConfig: act only on safe courses (None: unshielded)
 
     def describe(self) -> dict:
-        return {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
+        out = {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
+        if self.shield is not None:
+            out["shield"] = dataclasses.asdict(self.shield)
+        return out
 
     def sim_config_for(self, config):
         """``config`` with this checkpoint's action table, ownship block and observed neighbours
@@ -71,4 +78,7 @@ class DDQN:
         if sim.n_actions != self.n_actions:     # its indices would mean other heading offsets
             raise ValueError(f"{self.checkpoint}: the network has {self.n_actions} actions, the simulator "
                              f"{sim.n_actions}; build the simulator with DDQN.sim_config_for(config)")
-        return self.policy(sim)
+        if self.shield is None:
+            return self.policy(sim)
+        from .shield import shielded
+        return shielded(self.policy.q_values(sim), sim, self.shield)

@@ -74,6 +74,8 @@ def parse_args(argv=None):
     p.add_argument("--resolvers", nargs="*", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
                    help="resolver specs (default: none mvp exhaustive optimal), e.g. mvp:margin=1.1")
     p.add_argument("--ddqn", nargs="+", default=[], metavar="PATH", help="DDQN checkpoints, one per training seed")
+    p.add_argument("--ddqn-spec", default="ddqn", metavar="SPEC",
+                   help="how the checkpoints fly (default ddqn; e.g. ddqn:shield=on for the geometric shield)")
     p.add_argument("--count", type=int, default=None, help="override every set's size (first N scenarios)")
     p.add_argument("--batch-size", type=int, default=10_000, help="simulator rows per rollout chunk")
     p.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
@@ -97,6 +99,11 @@ def parse_args(argv=None):
     for path in args.ddqn:
         if not os.path.isfile(path):
             p.error(f"--ddqn: {path}: no such checkpoint file")
+    try:
+        if baselines.parse_spec(args.ddqn_spec)[0] != "ddqn":
+            p.error(f"--ddqn-spec: {args.ddqn_spec!r} is not a ddqn spec (ddqn[:shield=on,...])")
+    except ValueError as e:
+        p.error(f"--ddqn-spec: {e}")
     if args.count is not None and args.count < 1:
         p.error(f"--count={args.count} is invalid: must be >= 1")
     if args.batch_size < 1:
@@ -312,7 +319,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     rt = runtime.init()
     # every checkpoint is read (and refused if it cannot act) before any work starts
-    ddqn = [baselines.make("ddqn", checkpoint=path, device=rt.device) for path in args.ddqn]
+    ddqn = [baselines.make(args.ddqn_spec, checkpoint=path, device=rt.device) for path in args.ddqn]
     for res in ddqn:                    # ... and refused if it cannot fly one of the sets
         for set_name in args.sets:
             res.sim_config_for(evalsets.get(set_name, 1).sim_config)

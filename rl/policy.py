@@ -109,10 +109,15 @@ class GreedyPolicy:
         self.obs_dim = first.in_features if first is not None else None
 
     @torch.no_grad()
-    def __call__(self, sim):
+    def q_values(self, sim) -> torch.Tensor:
+        """Q(sim.obs, .) as (B, n_actions)."""
         if self.obs_dim is not None and sim.obs.shape[-1] != self.obs_dim:
             raise CheckpointError(fit_error(self.source, self.obs_dim, sim.obs.shape[-1]))
-        return self.qnet(sim.obs).argmax(dim=-1)
+        return self.qnet(sim.obs)
+
+    @torch.no_grad()
+    def __call__(self, sim):
+        return self.q_values(sim).argmax(dim=-1)
 
 
 def atomic_torch_save(obj, path):
