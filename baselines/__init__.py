@@ -15,7 +15,8 @@ loop over scenarios). Each has a ``name`` and ``describe()`` (its settings, for 
 ``make("mvp:margin=1.1,quantise=nearest")`` builds a resolver from a spec string (the CLI's
 form): a name, optionally followed by ``:`` and comma-separated ``field=value`` settings of
 its config dataclass; ``make("ddqn", checkpoint=path)`` for a checkpoint, and
-``make("ddqn:shield=on,horizon_s=90", checkpoint=path)`` for it shielded (``ShieldConfig`` fields).
+``make("ddqn:shield=on,horizon_s=90", checkpoint=path)`` for it shielded (``ShieldConfig`` fields;
+``shield=auto``, the default, shields a checkpoint trained with ``TrainConfig.shield``).
 """
 
 import dataclasses
@@ -77,13 +78,13 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
     if name == "ddqn":
         if checkpoint is None:
             raise ValueError("resolver 'ddqn' needs checkpoint=<path to a rl.policy checkpoint>")
-        shield = settings.pop("shield", "off")
-        if shield not in ("on", "off"):
-            raise ValueError(f"resolver setting shield={shield!r} is invalid: must be 'on' or 'off'")
+        shield = settings.pop("shield", "auto")
+        if shield not in ("auto", "on", "off"):
+            raise ValueError(f"resolver setting shield={shield!r} is invalid: must be 'auto' (as trained), 'on' or 'off'")
         if settings and shield == "off":
-            raise ValueError(f"resolver settings {sorted(settings)} need shield=on")
+            raise ValueError(f"resolver settings {sorted(settings)} need shield=on (or auto)")
         try:
-            return DDQN(checkpoint, device=device, shield=ShieldConfig(**settings) if shield == "on" else None)
+            return DDQN(checkpoint, device=device, shield=shield, shield_config=ShieldConfig(**settings))
         except TypeError as e:
             raise ConfigError(f"ShieldConfig: {e}") from None
     cls, cfg_cls = _CONFIGS[name]

@@ -22,12 +22,13 @@ class NoResolution:
 
 class DDQN:
     """Greedy policy of a trained DDQN checkpoint (``rl.policy.load_policy``), on ``sim.obs``;
-    with ``shield`` (a ``baselines.shield.ShieldConfig``) the greedy choice among the courses
-    the geometric shield leaves (``ddqn:shield=on`` in a spec)."""
+    with the shield on (``shield="on"``, or ``"auto"`` for a checkpoint trained with
+    ``TrainConfig.shield``; ``shield_config`` a ``baselines.shield.ShieldConfig``) the greedy
+    choice among the courses the geometric shield leaves (``ddqn:shield=on`` in a spec)."""
 
     name = "ddqn"
 
-    def __init__(self, checkpoint, device="cpu", shield=None):
+    def __init__(self, checkpoint, device="cpu", shield="auto", shield_config=None):
         from rl.policy import load_policy, read_checkpoint   # the agent is imported only when asked for
 
         self.checkpoint = os.fspath(checkpoint)
@@ -41,7 +42,13 @@ class DDQN:
         table = {k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim} if isinstance(sim, dict) else {}
         self.action_table = table or None
         self.policy = load_policy(self.checkpoint, device=device)
-        self.shield = shield        # a baselines.shield.ShieldConfig: act only on safe courses (None: unshielded)
+        # the shield: "on", "off", or "auto": as the run that trained it (TrainConfig.shield)
+        if shield not in ("auto", "on", "off"):
+            raise ValueError(f"shield={shield!r} is invalid: must be 'auto', 'on' or 'off'")
+        if shield == "auto":
+            shield = "on" if isinstance(run_cfg, dict) and run_cfg.get("shield") is True else "off"
+        from .shield import ShieldConfig
+        self.shield = (shield_config or ShieldConfig()) if shield == "on" else None   # None: unshielded
 
     def describe(self) -> dict:
         out = {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}

@@ -80,6 +80,8 @@ class TrainConfig:
     label_fraction: float = 0.25         # share of every mini-batch drawn from those labels (margin loss only)
     n_step: int = 1                      # n-step returns (rl/nstep.py): bootstrap gamma^k Q(s_t+k), k <= n
     dueling: bool = False                # dueling head: Q = V + A - mean(A) (rl/policy.py)
+    shield: bool = False                 # act through the geometric shield (baselines/shield.py) when collecting,
+                                         # validating and, by default, when the checkpoint flies
     # simulator and reward (docs/spec.md §2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -144,6 +146,8 @@ class TrainConfig:
             _bad("n_step", self.n_step, "an int in 1..64")
         if not isinstance(self.dueling, bool):
             _bad("dueling", self.dueling, "true or false")
+        if not isinstance(self.shield, bool):
+            _bad("shield", self.shield, "true or false")
         if self.activation not in ("leaky_relu", "relu", "tanh"):
             _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden

@@ -120,6 +120,51 @@ class GreedyPolicy:
         return self.q_values(sim).argmax(dim=-1)
 
 
+class ShieldedPolicy(GreedyPolicy):
+    """``GreedyPolicy`` through the geometric shield (``baselines.shield``): the greedy action
+    among the courses it leaves."""
+
+    def __init__(self, qnet: nn.Module, source: str = "policy", shield=None):
+        from baselines.shield import ShieldConfig
+
+        super().__init__(qnet, source)
+        self.shield = shield if shield is not None else ShieldConfig()
+
+    @torch.no_grad()
+    def __call__(self, sim):
+        from baselines.shield import shielded
+
+        return shielded(self.q_values(sim), sim, self.shield)
+
+
+class _ShieldStage(nn.Module):
+    def __init__(self, sim, shield):
+        super().__init__()
+        self.sim, self.shield = sim, shield
+
+    @torch.no_grad()
+    def forward(self, action, action_value):
+        from baselines.shield import safe_actions
+
+        safe, miss = safe_actions(self.sim, self.shield)
+        q = action_value.reshape(safe.shape)
+        a = action.reshape(-1).long()
+        best = torch.where(safe.any(-1), q.masked_fill(~safe, -float("inf")).argmax(-1), miss.argmax(-1))
+        ok = safe.gather(1, a.clamp(0, safe.shape[1] - 1)[:, None])[:, 0]
+        return torch.where(ok, a, best).reshape(action.shape).to(action.dtype)
+
+
+def shield_module(sim, shield=None):
+    """Collector stage after epsilon-greedy (a ``TensorDictModule``): an action the shield
+    (``baselines.shield``) forbids on ``sim`` now is replaced by the greedy action among the ones
+    it leaves (``action_value``: the actor's Q-values); explored actions it allows are kept."""
+    from baselines.shield import ShieldConfig
+    from tensordict.nn import TensorDictModule
+
+    stage = _ShieldStage(sim, shield if shield is not None else ShieldConfig())
+    return TensorDictModule(stage, in_keys=["action", "action_value"], out_keys=["action"])
+
+
 def atomic_torch_save(obj, path):
     """torch.save, atomically (see ``fe3lite.atomic``)."""
     with atomic_file(path, "wb") as f:

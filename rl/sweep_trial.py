@@ -82,7 +82,6 @@ def run_trial(config: dict, *, space: Space, refs: dict, sweep_dir: str):
     import fe3lite
     from baselines import evaluate
 
-    from .policy import GreedyPolicy
     from .train import Trainer
 
     point, seed, params = trial_identity(config, space)
@@ -97,7 +96,7 @@ def run_trial(config: dict, *, space: Space, refs: dict, sweep_dir: str):
 
     def on_epoch(trainer, row):
         with torch.no_grad():
-            run = evaluate.run(GreedyPolicy(trainer.qnet), val_set)
+            run = evaluate.run(trainer.greedy(), val_set)
         metrics = {k: float(v) for k, v in row.items() if isinstance(v, (int, float)) and k != "epoch"}
         metrics.update(summary(run, refs["validation"], "val"))
         metrics.update({"epoch": int(row["epoch"]), "point": -1 if point is None else point, "seed": seed})

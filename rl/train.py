@@ -34,8 +34,8 @@ from fe3lite.atomic import json_safe, write_json, write_text
 from .config import TrainConfig
 from .env import Fe3liteEnv, outcome_arrays
 from .learner import FusedLearner, TorchRLLearner, make_actor, make_egreedy
-from .policy import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, GreedyPolicy, atomic_torch_save,
-                     build_qnet, read_checkpoint)
+from .policy import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, GreedyPolicy, ShieldedPolicy,
+                     atomic_torch_save, build_qnet, read_checkpoint, shield_module)
 
 REPLAY_KEYS = ("observation", "action", "scenario", ("next", "observation"), ("next", "reward"),
                ("next", "terminated"), ("next", "truncated"), ("next", "done"))
@@ -107,7 +107,8 @@ class Trainer:
         self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
         self.egreedy = make_egreedy(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                     annealing_num_steps=cfg.eps_anneal_transitions, device=self.device)
-        self.collector = Collector(self.env, TensorDictSequential(self.actor, self.egreedy),
+        stages = [self.actor, self.egreedy] + ([shield_module(sim)] if cfg.shield else [])
+        self.collector = Collector(self.env, TensorDictSequential(*stages),
                                    frames_per_batch=cfg.envs, total_frames=-1, auto_register_policy_transforms=False)
         self.replay = ReplayBuffer(storage=LazyTensorStorage(cfg.replay_size, device=self.device),
                                    batch_size=cfg.batch_size)
@@ -222,8 +223,12 @@ class Trainer:
         self.demo_info["labels"] = self.demo_info.get("labels", 0) + n
         self.demo_info["label_s"] = self.demo_info.get("label_s", 0.0) + time.perf_counter() - t0
 
+    def greedy(self):
+        """The policy validation flies: greedy, through the shield with ``cfg.shield``."""
+        return ShieldedPolicy(self.qnet) if self.cfg.shield else GreedyPolicy(self.qnet)
+
     def validate(self, policy=None, on_event=None):
-        policy = policy or GreedyPolicy(self.qnet)
+        policy = policy or self.greedy()
         return rollout.run(self.val_sim, self.val_set, policy, flyout=self.cfg.validate_with_flyout,
                            on_event=on_event)
 
@@ -329,7 +334,7 @@ class Trainer:
             final["best_epoch"] = self.best["epoch"]
             final["best"] = {k: v for k, v in self.history[self.best["epoch"] - 1].items() if k.startswith("eval/")}
         write_json(self.out / "final.json", final)     # NaN/inf as null (json_safe)
-        tracks = first_scenario_tracks(self.val_set, self.cfg, GreedyPolicy(self.qnet), self.device)
+        tracks = first_scenario_tracks(self.val_set, self.cfg, self.greedy(), self.device)
         np.savez(self.out / "tracks_val0.npz", **tracks)
         plots.training_figures(self.history, self.out / "figures", self.cfg.sim.nmac_radius_m)
         plots.track_figure(tracks, self.out / "figures" / "fig9_tracks.png",
