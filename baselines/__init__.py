@@ -10,6 +10,7 @@ loop over scenarios). Each has a ``name`` and ``describe()`` (its settings, for 
 | ``mvp``      | Modified Voltage Potential, heading-only, ownship-only (``baselines.mvp``) |
 | ``exhaustive`` | best constant offset by batched search of all 91 (``baselines.exhaustive``) |
 | ``optimal``  | best single turn, 0.5 deg offsets, switch time in 0.1 s steps: the physical-limit reference (``baselines.optimal``) |
+| ``shield``   | the geometric shield alone: the safe course nearest the route (``baselines.shield``) |
 | ``ddqn``     | greedy policy of a trained checkpoint (``rl.policy``); ``ddqn:shield=on``: among the courses the geometric shield leaves (``baselines.shield``) |
 
 ``make("mvp:margin=1.1,quantise=nearest")`` builds a resolver from a spec string (the CLI's
@@ -27,12 +28,12 @@ from fe3lite.config import ConfigError
 from .exhaustive import Exhaustive, ExhaustiveConfig
 from .mvp import MVP, MVPConfig
 from .optimal import Optimal, OptimalConfig
-from .shield import ShieldConfig
+from .shield import NearestSafe, ShieldConfig
 from .simple import DDQN, NoResolution
 
-RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "ddqn")
+RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "shield", "ddqn")
 _CONFIGS = {"mvp": (MVP, MVPConfig), "exhaustive": (Exhaustive, ExhaustiveConfig), "optimal": (Optimal, OptimalConfig),
-            "ddqn": (DDQN, ShieldConfig)}
+            "shield": (NearestSafe, ShieldConfig), "ddqn": (DDQN, ShieldConfig)}
 
 
 def _parse_value(field, text):
@@ -94,6 +95,7 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
         raise ConfigError(f"{cfg_cls.__name__}: {e}") from None
 
 
-__all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NoResolution", "Optimal",
+__all__ = ["DDQN", "MVP", "RESOLVERS", "Exhaustive", "ExhaustiveConfig", "MVPConfig", "NearestSafe", "NoResolution",
+           "Optimal",
            "OptimalConfig", "ShieldConfig", "make",
            "parse_spec"]

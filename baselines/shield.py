@@ -15,6 +15,7 @@ never chooses: with the route safe it leaves the policy free to fly it, and with
 ``horizon_s`` below the look-ahead the policy may wait before it turns.
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -93,3 +94,23 @@ def shielded(q: torch.Tensor, sim, config: ShieldConfig = ShieldConfig()) -> tor
     safe, miss = safe_actions(sim, config)
     best = q.masked_fill(~safe, -math.inf).argmax(-1)
     return torch.where(safe.any(-1), best, miss.argmax(-1))
+
+
+class NearestSafe:
+    """The shield alone as a resolver: every step, the safe course nearest the route (ties: the
+    positive offset, away from the intruder in the mirrored frame); where none is safe, the
+    least unsafe. What the shield gives without a learned policy."""
+
+    name = "shield"
+
+    def __init__(self, config: ShieldConfig = ShieldConfig()):
+        self.config = config
+
+    def describe(self) -> dict:
+        return {"resolver": self.name, **dataclasses.asdict(self.config)}
+
+    @torch.no_grad()
+    def __call__(self, sim) -> torch.Tensor:
+        off = torch.arange(sim.n_actions, dtype=torch.float64, device=sim.device) - sim.config.center_action
+        q = (-off.abs() - 1e-3 * (off < 0)).expand(sim.batch_size, -1)
+        return shielded(q, sim, self.config)

@@ -39,7 +39,7 @@ import baselines
 from baselines import evaluate
 from fe3lite import atomic, cli, evalsets, rollout, runtime
 
-DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive", "optimal")
+DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "shield")
 
 # (metric key, column header, format) of the Markdown tables
 COLUMNS = (

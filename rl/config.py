@@ -10,7 +10,9 @@ Presets:
 - ``large``: thousands of parallel scenarios (for a GPU).
 - ``default``: the shipped model ``models/default.pt``: the ``energy`` reward, a mixed pool of
   100,000 training scenarios (256 per epoch), demonstrations from the exhaustive search
-  (pretraining and a share of every batch), validation on seed 3 (no evaluation set).
+  (pretraining and a share of every batch), the ownship's block in the observation
+  (``sim.obs_ownship``), acting through the geometric shield (``shield``, baselines/shield.py),
+  validation on seed 3 (no evaluation set).
 - ``tiny``: seconds; for smoke tests.
 - ``multi-quick``: the multi-intruder family (docs/spec.md §7): 4 intruders per scenario, the 2
   nearest besides the most urgent one in the observation (26 features), intruders from both
@@ -238,12 +240,13 @@ PRESETS = {
                   device="auto", sim=_quick_sim()),
     # the shipped model (models/default.pt): the energy reward, a 100k mixed training pool, DQfD-style
     # demonstrations from the exhaustive search (pretraining + a quarter of every batch), DAgger labels
-    # (the exhaustive search from 4096 visited states per epoch, half of every batch), then Double DQN
+    # (the exhaustive search from 4096 visited states per epoch, half of every batch), then Double DQN;
+    # the ownship's block in the observation, and acting through the geometric shield
     "default": dict(train_mix="mixed", pool_scenarios=100_000, train_scenarios=256, val_seed=3, val_side="both",
                     epochs=10, updates_per_step=8, lr=1e-4, eps_init=0.2, eps_end=0.02,
                     eps_anneal_transitions=200_000, replay_size=200_000, demo_scenarios=2000, demo_fraction=0.25,
                     demo_margin=0.1, demo_weight=10.0, pretrain_updates=20_000, dagger_states=4096,
-                    label_fraction=0.5, sim=SimConfig()),
+                    label_fraction=0.5, shield=True, sim=SimConfig(obs_ownship=True)),
     "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
                  warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
     "multi-quick": dict(generator="multi", train_scenarios=256, train_side="both", val_scenarios=100, val_side="both",

@@ -1,7 +1,7 @@
 """SimConfig.obs_ownship: the ownship's block after the Table-2 features (layout.OBS_OWN,
 docs/spec.md §4.1), checked against closed forms and the resolution test.
 
-Paper geometry with a crossing-time offset dt (docs/spec.md §5): both vehicles fly at V, the
+Paper geometry with a crossing-time offset dt (docs/spec.md §1): both vehicles fly at V, the
 intruder reaches the conflict point dt after the ownship, relative heading dpsi. Flying the
 route, which at the first detection is the direct leg, the relative velocity is
 V (u_i - u_o), of norm 2 V sin(dpsi / 2), and the relative position at the ownship's

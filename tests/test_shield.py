@@ -24,7 +24,7 @@ def _reset(n, seed, **params):
 
 
 def test_route_course_miss_is_the_closed_form_and_courses_fly_at_airspeed():
-    # docs/spec.md §5: crossing-time offset dt, equal speeds V, relative heading dpsi: the
+    # docs/spec.md §1: crossing-time offset dt, equal speeds V, relative heading dpsi: the
     # straight-line miss distance is V |dt| cos(dpsi / 2)
     sim, sc = _reset(50, 31, crossing_time_offset_s=[-7.0, 7.0])
     miss = predicted_miss(sim, 1000.0)[:, CFG.center_action].numpy()
@@ -158,3 +158,16 @@ def test_bad_train_shield_value_is_refused():
 
     with pytest.raises(ConfigError, match=r"TrainConfig.shield='yes' is invalid: must be true or false"):
         preset("tiny", shield="yes")
+
+
+def test_the_shield_alone_resolves_without_nmac_on_its_nearest_safe_course():
+    res = baselines.make("shield:margin=0.05")
+    assert res.describe() == {"resolver": "shield", "horizon_s": None, "margin": 0.05}
+    sim, _ = _reset(40, 36)
+    a = res(sim)
+    safe, _ = safe_actions(sim, ShieldConfig())
+    off = (a - CFG.center_action).abs()
+    nearest = torch.where(safe, (torch.arange(91) - CFG.center_action).abs(), 999).amin(-1)
+    assert torch.equal(off, nearest) and safe.gather(1, a[:, None]).all()
+    s = evaluate.summarize(evaluate.run(res, evalsets.stress_offset(200)))
+    assert s["nmac_count"] == 0
