@@ -101,10 +101,10 @@ def main(argv=None):
     with atomic.atomic_path(model, suffix=".pt") as tmp:
         shutil.copyfile(ck, tmp)
     seen = {"train_seed": config["train_seed"], "train_mix": config["train_mix"], "val_seed": config["val_seed"]}
-    if config.get("train_mix") == "mixed":
+    if config.get("train_mix") in ("mixed", "mixed-late"):
         from rl.pools import part_seeds
 
-        seen["train_pool_seeds"] = part_seeds(config["train_seed"])
+        seen["train_pool_seeds"] = part_seeds(config["train_seed"], config["train_mix"])
     metrics = {}
     t0 = time.perf_counter()
     if args.compare:

@@ -71,7 +71,8 @@ class TrainConfig:
     torch_threads: int = 1               # torch intra-op threads (0: torch's default); one is fastest for a
                                          # 64-wide MLP on a small CPU shared with the simulator's threads
     # learning levers (docs/results/levers.md); the defaults leave the memorandum's protocol as it is
-    train_mix: str = "paper"             # "paper": train_side of the paper family; "mixed": + stress families
+    train_mix: str = "paper"             # "paper": train_side of the paper family; "mixed": + stress families;
+                                         # "mixed-late": + late-detection encounters (rl/pools.py)
     pool_scenarios: int = 0              # > train_scenarios: a training pool; each epoch flies its next slice
     demo_scenarios: int = 0              # pool scenarios flown by the exhaustive search as demonstrations
     demo_fraction: float = 0.25          # share of every mini-batch drawn from the demonstrations
@@ -119,8 +120,8 @@ class TrainConfig:
             _bad("eps_end", self.eps_end, f"<= eps_init ({self.eps_init})")
         if self.learner not in ("fused", "torchrl"):
             _bad("learner", self.learner, "'fused' or 'torchrl'")
-        if self.train_mix not in ("paper", "mixed"):
-            _bad("train_mix", self.train_mix, "'paper' or 'mixed'")
+        if self.train_mix not in ("paper", "mixed", "mixed-late"):
+            _bad("train_mix", self.train_mix, "'paper', 'mixed' or 'mixed-late'")
         for k in ("pool_scenarios", "demo_scenarios", "pretrain_updates"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:

@@ -4,7 +4,8 @@
   set (paper family, ``train_side``); ``"mixed"`` draws equal parts of the paper family (both
   sides) and of the stress families' parameter ranges (crossing-time offset U[-7, 7] s,
   airspeeds U[10, 20] m/s, wind U[0, 10] m/s), each part from its own seed derived from
-  ``train_seed``. No seed reserved for evaluation (``fe3lite.evalsets.RESERVED_SEEDS``) is used.
+  ``train_seed``; ``"mixed-late"`` adds a fifth part, encounters starting 1,900 m from the
+  conflict point (found 70-95 s before it: late detection by geometry). No seed reserved for evaluation (``fe3lite.evalsets.RESERVED_SEEDS``) is used.
   With ``generator="multi"`` (K > 1 intruders, docs/spec.md §7) every part is the multi family
   whose intruder 0 and ownship are that part's paper family (``family_params``).
 - ``family_params``: the ``fe3lite.generate`` params of a run's scenario family.
@@ -29,9 +30,16 @@ MIXED_PARTS = (
 )
 
 
-def part_seeds(train_seed: int) -> list:
+# "mixed-late" adds encounters that start 1900 m from the conflict point, so that the conflict is
+# found 70-95 s before it (at the start, t_in = (1900 m - R / (2 sin(dpsi / 2))) / 20 m/s): the late
+# detections of the stress_late set's 90 s look-ahead, by geometry, with the 180 s look-ahead
+LATE_PART = {"side": "both", "distance_to_conflict_m": 1900.0}
+MIXES = {"mixed": MIXED_PARTS, "mixed-late": MIXED_PARTS + (LATE_PART,)}
+
+
+def part_seeds(train_seed: int, mix: str = "mixed") -> list:
     """Seeds of the mixed pool's parts: 10,000 + 10 x train_seed + part (clear of the evaluation seeds)."""
-    return [10_000 + 10 * train_seed + k for k in range(len(MIXED_PARTS))]
+    return [10_000 + 10 * train_seed + k for k in range(len(MIXES[mix]))]
 
 
 def family_params(generator: str, paper: dict, generator_params=None, n_intruders: int = 1) -> dict:
@@ -50,18 +58,19 @@ def training_pool(count: int, seed: int, mix: str, side: str, generator: str = "
         if seed in RESERVED_SEEDS:
             raise ConfigError(f"TrainConfig.train_seed={seed} is invalid: it is reserved for evaluation sets")
         return fe3lite.generate(generator, count, seed=seed, params=family({"side": side}))
-    if mix != "mixed":
-        raise ConfigError(f"TrainConfig.train_mix={mix!r} is invalid: must be 'paper' or 'mixed'")
-    sizes = [count // len(MIXED_PARTS) + (k < count % len(MIXED_PARTS)) for k in range(len(MIXED_PARTS))]
+    if mix not in MIXES:
+        raise ConfigError(f"TrainConfig.train_mix={mix!r} is invalid: must be 'paper', 'mixed' or 'mixed-late'")
+    mixed = MIXES[mix]
+    sizes = [count // len(mixed) + (k < count % len(mixed)) for k in range(len(mixed))]
     parts = [fe3lite.generate(generator, n, seed=s, params=family(p))
-             for n, s, p in zip(sizes, part_seeds(seed), MIXED_PARTS) if n > 0]
+             for n, s, p in zip(sizes, part_seeds(seed, mix), mixed) if n > 0]
     table = np.concatenate([p.table for p in parts])
     labels = {k: np.concatenate([p.labels[k] for p in parts]) for k in parts[0].labels}
     # interleave the parts so that any slice of the pool mixes them
     order = np.argsort(np.concatenate([np.arange(len(p.table)) * len(parts) + j for j, p in enumerate(parts)]),
                        kind="stable")
     return ScenarioSet(table[order], {k: v[order] for k, v in labels.items()}, generator,
-                       {"mixed": [family(p) for p in MIXED_PARTS]}, seed)
+                       {"mixed": [family(p) for p in mixed]}, seed)
 
 
 @torch.no_grad()
