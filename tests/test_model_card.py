@@ -38,7 +38,7 @@ def test_model_card_describes_the_checkpoint():
 
 def test_model_loads_as_a_resolver_and_resolves():
     resolver = baselines.make("ddqn", checkpoint=str(MODEL))
-    sim = fe3lite.Simulator(4)
+    sim = fe3lite.Simulator(4, resolver.sim_config_for(fe3lite.SimConfig()))
     out = rollout.run(sim, evalsets.paper_validation(4).scenarios, resolver)
     assert out["resolved"].sum() >= 3 and isinstance(resolver(sim), torch.Tensor)
 

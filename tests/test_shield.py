@@ -99,10 +99,16 @@ def test_forbidden_courses_include_the_route_of_a_real_conflict_and_shielded_pic
     assert torch.equal(shielded(q, sim)[trapped], miss.argmax(-1)[trapped])
 
 
-def test_a_shielded_checkpoint_has_no_nmac_where_unshielded_it_collides():
+def test_a_shielded_checkpoint_has_no_nmac_where_unshielded_it_collides(tmp_path):
+    from rl.policy import build_qnet, save_checkpoint
+
+    torch.manual_seed(0)                                 # an untrained network: it collides often
+    p = tmp_path / "untrained.pt"
+    save_checkpoint(p, build_qnet(10, 91, (16,)), {"obs_dim": 10, "n_actions": 91, "hidden": [16],
+                                                   "activation": "leaky_relu"})
     es = evalsets.stress_offset(300)
-    plain = baselines.make("ddqn:shield=off", checkpoint="models/default.pt")
-    guarded = baselines.make("ddqn:shield=on", checkpoint="models/default.pt")
+    plain = baselines.make("ddqn:shield=off", checkpoint=p)
+    guarded = baselines.make("ddqn:shield=on", checkpoint=p)
     s_plain = evaluate.summarize(evaluate.run(plain, es))
     s_guard = evaluate.summarize(evaluate.run(guarded, es))
     assert s_plain["nmac_count"] > 0
