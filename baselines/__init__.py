@@ -71,6 +71,20 @@ def parse_spec(spec: str):
     return name, settings
 
 
+def ddqn_settings(settings: dict):
+    """A ddqn spec's settings -> (shield "auto" / "on" / "off", ShieldConfig); raises naming the field."""
+    settings = dict(settings)
+    shield = settings.pop("shield", "auto")
+    if shield not in ("auto", "on", "off"):
+        raise ValueError(f"resolver setting shield={shield!r} is invalid: must be 'auto' (as trained), 'on' or 'off'")
+    if settings and shield == "off":
+        raise ValueError(f"resolver settings {sorted(settings)} need shield=on (or auto)")
+    try:
+        return shield, ShieldConfig(**settings)
+    except TypeError as e:
+        raise ConfigError(f"ShieldConfig: {e}") from None
+
+
 def make(spec: str, *, checkpoint=None, device="cpu"):
     """Build a resolver from a spec string (see module docstring)."""
     name, settings = parse_spec(spec)
@@ -79,15 +93,8 @@ def make(spec: str, *, checkpoint=None, device="cpu"):
     if name == "ddqn":
         if checkpoint is None:
             raise ValueError("resolver 'ddqn' needs checkpoint=<path to a rl.policy checkpoint>")
-        shield = settings.pop("shield", "auto")
-        if shield not in ("auto", "on", "off"):
-            raise ValueError(f"resolver setting shield={shield!r} is invalid: must be 'auto' (as trained), 'on' or 'off'")
-        if settings and shield == "off":
-            raise ValueError(f"resolver settings {sorted(settings)} need shield=on (or auto)")
-        try:
-            return DDQN(checkpoint, device=device, shield=shield, shield_config=ShieldConfig(**settings))
-        except TypeError as e:
-            raise ConfigError(f"ShieldConfig: {e}") from None
+        shield, config = ddqn_settings(settings)
+        return DDQN(checkpoint, device=device, shield=shield, shield_config=config)
     cls, cfg_cls = _CONFIGS[name]
     try:
         return cls(cfg_cls(**settings))

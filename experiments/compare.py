@@ -70,9 +70,10 @@ def parse_args(argv=None):
     p.add_argument("--baselines-from", default=None, metavar="DIR",
                    help="reuse the resolvers of an earlier compare.py output (its compare.json and outcomes_*.npz, "
                         "same sets and counts): their rows are copied and they are the energy references; "
-                        "resolvers it holds are not run again")
-    p.add_argument("--resolvers", nargs="*", default=list(DEFAULT_RESOLVERS), metavar="SPEC",
-                   help="resolver specs (default: none mvp exhaustive optimal), e.g. mvp:margin=1.1")
+                        "without --resolvers, the default resolvers it holds are not run again (those given "
+                        "with --resolvers are)")
+    p.add_argument("--resolvers", nargs="*", default=None, metavar="SPEC",
+                   help=f"resolver specs (default: {' '.join(DEFAULT_RESOLVERS)}), e.g. mvp:margin=1.1")
     p.add_argument("--ddqn", nargs="+", default=[], metavar="PATH", help="DDQN checkpoints, one per training seed")
     p.add_argument("--ddqn-spec", default="ddqn", metavar="SPEC",
                    help="how the checkpoints fly (default ddqn; e.g. ddqn:shield=on for the geometric shield)")
@@ -82,6 +83,9 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     args = p.parse_args(argv)
+    args.resolvers_given = args.resolvers is not None
+    if args.resolvers is None:
+        args.resolvers = list(DEFAULT_RESOLVERS)
     for s in args.sets:
         if s not in evalsets.SETS:
             p.error(f"--sets: {s!r} is unknown; available: {', '.join(evalsets.SETS)}")
@@ -100,8 +104,10 @@ def parse_args(argv=None):
         if not os.path.isfile(path):
             p.error(f"--ddqn: {path}: no such checkpoint file")
     try:
-        if baselines.parse_spec(args.ddqn_spec)[0] != "ddqn":
+        name, settings = baselines.parse_spec(args.ddqn_spec)
+        if name != "ddqn":
             p.error(f"--ddqn-spec: {args.ddqn_spec!r} is not a ddqn spec (ddqn[:shield=on,...])")
+        baselines.ddqn_settings(settings)
     except ValueError as e:
         p.error(f"--ddqn-spec: {e}")
     if args.count is not None and args.count < 1:
@@ -335,14 +341,16 @@ def main(argv=None) -> dict:
         runs = {}
         # each checkpoint flies with the action table it was trained with (CheckpointError if unknown)
         es_ddqn = [dataclasses.replace(es, sim_config=res.sim_config_for(es.sim_config)) for res in ddqn]
-        old_rows = {}
+        old_rows, loaded = {}, {}
         if args.baselines_from:
             old_rows, loaded, described = _load_baselines(args.baselines_from, set_name, es)
-            loaded = {k: v for k, v in loaded.items() if k not in specs}
+            if args.resolvers_given:      # given resolvers run again; by default the reused ones do not
+                loaded = {k: v for k, v in loaded.items() if k not in specs}
             old_rows = {k: v for k, v in old_rows.items() if k in loaded}
             runs.update(loaded)
             results["resolvers"].update({k: described[k] for k in loaded if k in described})
-        for spec in specs:
+        fresh = [s for s in specs if s not in loaded]
+        for spec in fresh:
             res = baselines.make(spec)
             results["resolvers"][spec] = res.describe()
             runs[spec] = evaluate.run(res, es, batch_size=args.batch_size, device=rt.device)
@@ -354,14 +362,14 @@ def main(argv=None) -> dict:
             runs[f"ddqn[{i}]"] = evaluate.run(res, es_i, batch_size=args.batch_size, device=rt.device)
             _log(f"{set_name:17s} {'ddqn[' + str(i) + ']':28s} {runs[f'ddqn[{i}]'].wall_s:7.1f} s")
         wall_set = time.perf_counter() - t_set
-        every = [*old_rows, *specs]
+        every = [*old_rows, *fresh]
         ref = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "exhaustive"), None)
         opt = next((runs[s] for s in every if baselines.parse_spec(s)[0] == "optimal"), None)
-        summary = {spec: evaluate.summarize(runs[spec], ref, opt) for spec in specs}
+        summary = {spec: evaluate.summarize(runs[spec], ref, opt) for spec in fresh}
         for spec, row in old_rows.items():      # an earlier resolver against an optimal run made now
             if opt is not None and not math.isfinite(row["delta_e_ratio_to_optimal"]):
                 row["delta_e_ratio_to_optimal"] = evaluate.summarize(runs[spec], ref, opt)["delta_e_ratio_to_optimal"]
-        ordered = {**old_rows, **{s: summary[s] for s in args.resolvers}}   # table rows in the order asked for
+        ordered = {**old_rows, **{s: summary[s] for s in args.resolvers if s in summary}}   # rows in the order asked for
         per_seed = [evaluate.summarize(runs[f"ddqn[{i}]"], ref, opt) for i in range(len(args.ddqn))]
         if per_seed:
             ordered["ddqn"] = evaluate.aggregate(per_seed)

@@ -75,7 +75,9 @@ def test_compare_refuses_bad_arguments(tmp_path, compare, capsys):
                       (["--resolvers", "ddqn"], "give DDQN checkpoints with --ddqn"),
                       (["--resolvers", "mvp:margin=x"], "margin='x' is invalid"),
                       (["--ddqn", str(tmp_path / "missing.pt")], "no such checkpoint file"),
-                      (["--count", "0"], "--count=0 is invalid")):
+                      (["--count", "0"], "--count=0 is invalid"),
+                      (["--ddqn-spec", "mvp"], "'mvp' is not a ddqn spec"),
+                      (["--ddqn-spec", "ddqn:shield=sometimes"], "shield='sometimes' is invalid")):
         with pytest.raises(SystemExit):
             compare.parse_args(argv)
         assert msg in capsys.readouterr().err
@@ -96,6 +98,13 @@ def test_baselines_from_an_earlier_comparison(tmp_path, compare):
     assert new["exhaustive"]["delta_e_mean_kj"] == pytest.approx(old["exhaustive"]["delta_e_mean_kj"])
     md = (again / "compare.md").read_text()
     assert "| exhaustive |" in md and "| ddqn (2 seeds) |" in md
+    # without --resolvers: the default resolvers it lacks run, the ones it holds are copied
+    more = compare.main(["--sets", "paper_validation", "--count", "5", "--baselines-from", str(first),
+                         "--out", str(tmp_path / "more"), "--no-plots"])
+    rows = more["sets"]["paper_validation"]["summary"]
+    assert set(rows) == set(compare.DEFAULT_RESOLVERS)
+    assert rows["exhaustive"]["wall_s"] == old["exhaustive"]["wall_s"]            # copied, not run again
+    assert rows["shield"]["nmac_count"] == 0 and rows["optimal"]["delta_e_ratio_to_exhaustive"] <= 1.0 + 1e-6
 
 
 def test_compare_on_multi_intruder_sets_with_a_pairwise_checkpoint(tmp_path, compare):
