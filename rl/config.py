@@ -9,7 +9,8 @@ Presets:
 - ``quick``: the README's main job: a few minutes on 2 CPU cores.
 - ``large``: thousands of parallel scenarios (for a GPU).
 - ``default``: the shipped model ``models/default.pt``: the ``energy`` reward, a mixed pool of
-  100,000 training scenarios (256 per epoch), demonstrations from the exhaustive search
+  100,000 training scenarios (256 per epoch; ``mixed-late``: the paper family, the stress
+  families' ranges and late-detection encounters), demonstrations from the exhaustive search
   (pretraining and a share of every batch), the ownship's block in the observation
   (``sim.obs_ownship``), acting through the geometric shield (``shield``, baselines/shield.py),
   validation on seed 3 (no evaluation set).
@@ -243,7 +244,7 @@ PRESETS = {
     # demonstrations from the exhaustive search (pretraining + a quarter of every batch), DAgger labels
     # (the exhaustive search from 4096 visited states per epoch, half of every batch), then Double DQN;
     # the ownship's block in the observation, and acting through the geometric shield
-    "default": dict(train_mix="mixed", pool_scenarios=100_000, train_scenarios=256, val_seed=3, val_side="both",
+    "default": dict(train_mix="mixed-late", pool_scenarios=100_000, train_scenarios=256, val_seed=3, val_side="both",
                     epochs=10, updates_per_step=8, lr=1e-4, eps_init=0.2, eps_end=0.02,
                     eps_anneal_transitions=200_000, replay_size=200_000, demo_scenarios=2000, demo_fraction=0.25,
                     demo_margin=0.1, demo_weight=10.0, pretrain_updates=20_000, dagger_states=4096,
