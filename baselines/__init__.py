@@ -72,7 +72,8 @@ def parse_spec(spec: str):
 
 
 def ddqn_settings(settings: dict):
-    """A ddqn spec's settings -> (shield "auto" / "on" / "off", ShieldConfig); raises naming the field."""
+    """A ddqn spec's settings -> (shield "auto" / "on" / "off", ShieldConfig or None where no field
+    is given); raises naming the field."""
     settings = dict(settings)
     shield = settings.pop("shield", "auto")
     if shield not in ("auto", "on", "off"):
@@ -80,7 +81,7 @@ def ddqn_settings(settings: dict):
     if settings and shield == "off":
         raise ValueError(f"resolver settings {sorted(settings)} need shield=on (or auto)")
     try:
-        return shield, ShieldConfig(**settings)
+        return shield, (ShieldConfig(**settings) if settings else None)   # None: the checkpoint's (or the default)
     except TypeError as e:
         raise ConfigError(f"ShieldConfig: {e}") from None
 

@@ -48,7 +48,9 @@ class DDQN:
         if shield == "auto":
             shield = "on" if isinstance(run_cfg, dict) and run_cfg.get("shield") is True else "off"
         from .shield import ShieldConfig
-        self.shield = (shield_config or ShieldConfig()) if shield == "on" else None   # None: unshielded
+        trained = ShieldConfig(horizon_s=run_cfg.get("shield_horizon_s")) if isinstance(run_cfg, dict) else ShieldConfig()
+        # None: unshielded; without a shield_config, the horizon it was trained with
+        self.shield = (shield_config or trained) if shield == "on" else None
 
     def describe(self) -> dict:
         out = {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}

@@ -86,6 +86,7 @@ class TrainConfig:
     dueling: bool = False                # dueling head: Q = V + A - mean(A) (rl/policy.py)
     shield: bool = False                 # act through the geometric shield (baselines/shield.py) when collecting,
                                          # validating and, by default, when the checkpoint flies
+    shield_horizon_s: float | None = None  # the shield's horizon (None: the simulator's look-ahead)
     # simulator and reward (docs/spec.md §2-4)
     sim: SimConfig = field(default_factory=SimConfig)
     # outputs
@@ -152,6 +153,12 @@ class TrainConfig:
             _bad("dueling", self.dueling, "true or false")
         if not isinstance(self.shield, bool):
             _bad("shield", self.shield, "true or false")
+        h = self.shield_horizon_s
+        if h is not None and (not isinstance(h, (int, float)) or isinstance(h, bool) or not math.isfinite(h)
+                              or not 0 < h <= 3600):
+            _bad("shield_horizon_s", h, "null (the look-ahead) or a number of seconds in (0, 3600]")
+        if h is not None and not self.shield:
+            _bad("shield_horizon_s", h, "null unless shield is true")
         if self.activation not in ("leaky_relu", "relu", "tanh"):
             _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden

@@ -107,7 +107,7 @@ class Trainer:
         self.actor = make_actor(self.qnet, self.env.action_spec_unbatched)
         self.egreedy = make_egreedy(self.env.action_spec_unbatched, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                     annealing_num_steps=cfg.eps_anneal_transitions, device=self.device)
-        stages = [self.actor, self.egreedy] + ([shield_module(sim)] if cfg.shield else [])
+        stages = [self.actor, self.egreedy] + ([shield_module(sim, self.shield_config())] if cfg.shield else [])
         self.collector = Collector(self.env, TensorDictSequential(*stages),
                                    frames_per_batch=cfg.envs, total_frames=-1, auto_register_policy_transforms=False)
         self.replay = ReplayBuffer(storage=LazyTensorStorage(cfg.replay_size, device=self.device),
@@ -225,7 +225,12 @@ class Trainer:
 
     def greedy(self):
         """The policy validation flies: greedy, through the shield with ``cfg.shield``."""
-        return ShieldedPolicy(self.qnet) if self.cfg.shield else GreedyPolicy(self.qnet)
+        return ShieldedPolicy(self.qnet, shield=self.shield_config()) if self.cfg.shield else GreedyPolicy(self.qnet)
+
+    def shield_config(self):
+        from baselines.shield import ShieldConfig
+
+        return ShieldConfig(horizon_s=self.cfg.shield_horizon_s)
 
     def validate(self, policy=None, on_event=None):
         policy = policy or self.greedy()

@@ -177,3 +177,18 @@ def test_the_shield_alone_resolves_without_nmac_on_its_nearest_safe_course():
     assert torch.equal(off, nearest) and safe.gather(1, a[:, None]).all()
     s = evaluate.summarize(evaluate.run(res, evalsets.stress_offset(200)))
     assert s["nmac_count"] == 0
+
+
+def test_a_checkpoint_flies_with_the_shield_horizon_it_was_trained_with(tmp_path):
+    from rl.config import preset
+    from rl.policy import build_qnet, save_checkpoint
+
+    net = {"obs_dim": 10, "n_actions": 91, "hidden": [8], "activation": "leaky_relu"}
+    p = tmp_path / "h.pt"
+    save_checkpoint(p, build_qnet(10, 91, (8,)), net, run_config={"shield": True, "shield_horizon_s": 150.0, "sim": {}})
+    assert baselines.make("ddqn", checkpoint=p).describe()["shield"] == {"horizon_s": 150.0, "margin": 0.05}
+    assert baselines.make("ddqn:shield=on,horizon_s=60", checkpoint=p).describe()["shield"]["horizon_s"] == 60.0
+    with pytest.raises(ConfigError, match=r"TrainConfig.shield_horizon_s=100 is invalid: must be null unless shield"):
+        preset("tiny", shield_horizon_s=100)
+    with pytest.raises(ConfigError, match=r"TrainConfig.shield_horizon_s=-5 is invalid: must be null \(the look-ahead\)"):
+        preset("tiny", shield=True, shield_horizon_s=-5)
