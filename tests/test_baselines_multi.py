@@ -187,13 +187,17 @@ def test_multi_sets_carry_k_and_fresh_seeds():
                                            params={"side": "both"}).table)
 
 
-def test_ddqn_refuses_a_simulator_whose_observation_it_cannot_read():
-    from rl.policy import CheckpointError
+def test_ddqn_refuses_a_simulator_whose_observation_it_cannot_read(tmp_path):
+    from rl.policy import CheckpointError, build_qnet, save_checkpoint
 
-    res = baselines.make("ddqn", checkpoint="models/default.pt")
+    path = tmp_path / "pairwise.pt"                     # a pairwise network: 10 features
+    save_checkpoint(path, build_qnet(10, 91, (8,)), {"obs_dim": 10, "n_actions": 91, "hidden": [8],
+                                                      "activation": "leaky_relu"})
+    res = baselines.make("ddqn", checkpoint=path)
     cfg = SimConfig(n_intruders=3, obs_intruders=2)
-    with pytest.raises(CheckpointError, match=r"reads 10 observation features \(SimConfig.obs_intruders=0\), "
-                                              r"the simulator gives 26 \(obs_intruders=2\)"):
+    with pytest.raises(CheckpointError, match=r"reads 10 observation features \(SimConfig obs_ownship=False, "
+                                              r"obs_intruders=0\), the simulator gives 26 \(obs_ownship=False, "
+                                              r"obs_intruders=2\)"):
         res(fe3lite.Simulator(2, cfg))
     # the configuration it is flown in observes what it was trained on
     assert res.sim_config_for(cfg) == cfg.replace(obs_intruders=0)

@@ -121,7 +121,6 @@ def test_gymnasium_env_infers_and_checks_the_number_of_intruders(multi8):
 
 
 # ------------------------------------------------------------------ training ----------
-MODELS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models"
 
 
 @pytest.fixture(scope="module")
@@ -160,17 +159,21 @@ def test_training_on_the_multi_family_writes_a_checkpoint_that_flies_k4(multi_ru
     assert np.all(outcomes["steps"] > 0)
 
 
-def test_a_checkpoint_refuses_a_simulator_of_another_observation_width(multi_run):
+def test_a_checkpoint_refuses_a_simulator_of_another_observation_width(multi_run, tmp_path):
     import baselines
     from fe3lite import rollout
-    from rl.policy import CheckpointError
+    from rl.policy import CheckpointError, build_qnet, save_checkpoint
 
     out, _, _ = multi_run
     scen = fe3lite.generate("multi", 2, seed=11, params={"n_intruders": K})
-    pairwise = baselines.make("ddqn", checkpoint=MODELS / "default.pt")          # obs_dim 10
-    with pytest.raises(CheckpointError, match=r"default.pt: the network reads 10 observation features "
-                                              r"\(SimConfig.obs_intruders=0\), the simulator gives 26 "
-                                              r"\(obs_intruders=2\): fly it with SimConfig\(obs_intruders=0\)"):
+    path = tmp_path / "pairwise.pt"                     # obs_dim 10
+    save_checkpoint(path, build_qnet(10, 91, (8,)), {"obs_dim": 10, "n_actions": 91, "hidden": [8],
+                                                      "activation": "leaky_relu"})
+    pairwise = baselines.make("ddqn", checkpoint=path)
+    with pytest.raises(CheckpointError, match=r"pairwise.pt: the network reads 10 observation features "
+                                              r"\(SimConfig obs_ownship=False, obs_intruders=0\), the simulator gives "
+                                              r"26 \(obs_ownship=False, obs_intruders=2\): fly it with "
+                                              r"SimConfig\(obs_ownship=False, obs_intruders=0\)"):
         rollout.run(fe3lite.Simulator(2, CFG), scen, pairwise)
     # with obs_intruders=0 it sees the most urgent intruder's 10 features and flies K = 4
     rollout.run(fe3lite.Simulator(2, CFG.replace(obs_intruders=0)), scen, pairwise, flyout=False)
