@@ -67,10 +67,8 @@ class DDQN:
         from rl.policy import CheckpointError, check_fits, obs_intruders_of
 
         if self.obs_dim is not None and (self.obs_dim, self.obs_ownship) != (config.obs_dim, config.obs_ownship):
-            config = config.replace(obs_ownship=self.obs_ownship,
-                                    obs_intruders=obs_intruders_of(self.obs_dim, self.obs_ownship))
-        net = {"obs_dim": self.obs_dim, "obs_ownship": self.obs_ownship}
-        check_fits(net, config, self.checkpoint)     # its observation
+            config = config.replace(obs_ownship=self.obs_ownship, obs_intruders=obs_intruders_of(self.obs_dim))
+        check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation
         if config.n_actions == self.n_actions:
             return config
         if self.action_table:

@@ -17,6 +17,7 @@ measured, next to MVP and the exhaustive search, on the evaluation sets
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -133,7 +134,9 @@ def main(argv=None):
             continue
         es = unseen_set(name, args.count) if name in UNSEEN else evalsets.get(name, args.count)
         runs = {spec: evaluate.run(baselines.make(spec), es, device=rt.device) for spec in ("exhaustive", "mvp")}
-        runs["ddqn"] = evaluate.run(baselines.make("ddqn", checkpoint=model, device=rt.device), es, device=rt.device)
+        res = baselines.make("ddqn", checkpoint=model, device=rt.device)     # flown as it was trained
+        es_ddqn = dataclasses.replace(es, sim_config=res.sim_config_for(es.sim_config))
+        runs["ddqn"] = evaluate.run(res, es_ddqn, device=rt.device)
         metrics[name] = {"evalset": es.describe(),
                          **{k: {m: evaluate.summarize(v, runs["exhaustive"]).get(m) for m in METRICS}
                             for k, v in runs.items()}}

@@ -70,31 +70,36 @@ def build_qnet(obs_dim: int = 10, n_actions: int = 91, hidden=(64, 64, 64), acti
     return nn.Sequential(*layers)
 
 
-def obs_intruders_of(obs_dim: int, obs_ownship: bool = False) -> int:
-    """The ``SimConfig.obs_intruders`` whose observation has ``obs_dim`` features (with the
-    ownship's block when ``obs_ownship``)."""
+def obs_ownship_of(obs_dim: int) -> bool:
+    """Whether an observation of ``obs_dim`` features carries the ownship's block: the widths are
+    10 + 8 k without it and 12 + 8 k with it, so the width tells."""
     from fe3lite.layout import OBS_DIM, OBS_NEIGHBOUR, OBS_OWN
 
-    return (obs_dim - OBS_DIM - obs_ownship * len(OBS_OWN)) // len(OBS_NEIGHBOUR)
+    return (obs_dim - OBS_DIM) % len(OBS_NEIGHBOUR) == len(OBS_OWN)
 
 
-def _obs_fields(obs_dim: int, obs_ownship: bool) -> str:
-    return f"obs_ownship={obs_ownship}, obs_intruders={obs_intruders_of(obs_dim, obs_ownship)}"
+def obs_intruders_of(obs_dim: int) -> int:
+    """The ``SimConfig.obs_intruders`` whose observation has ``obs_dim`` features."""
+    from fe3lite.layout import OBS_DIM, OBS_NEIGHBOUR, OBS_OWN
+
+    return (obs_dim - OBS_DIM - obs_ownship_of(obs_dim) * len(OBS_OWN)) // len(OBS_NEIGHBOUR)
 
 
-def fit_error(source, net_obs_dim: int, sim_obs_dim: int, net_ownship: bool = False,
-              sim_ownship: bool = False) -> str:
-    mine = _obs_fields(net_obs_dim, net_ownship)
+def _obs_fields(obs_dim: int) -> str:
+    return f"obs_ownship={obs_ownship_of(obs_dim)}, obs_intruders={obs_intruders_of(obs_dim)}"
+
+
+def fit_error(source, net_obs_dim: int, sim_obs_dim: int) -> str:
+    mine = _obs_fields(net_obs_dim)
     return (f"{source}: the network reads {net_obs_dim} observation features (SimConfig {mine}), the simulator "
-            f"gives {sim_obs_dim} ({_obs_fields(sim_obs_dim, sim_ownship)}): fly it with SimConfig({mine})")
+            f"gives {sim_obs_dim} ({_obs_fields(sim_obs_dim)}): fly it with SimConfig({mine})")
 
 
 def check_fits(net: dict, config, path="checkpoint"):
-    """Refuse a checkpoint's "net" whose observation is not ``config``'s (width ``obs_dim``,
-    and the ownship's block ``obs_ownship``)."""
-    own = bool(net.get("obs_ownship", False))
-    if net["obs_dim"] != config.obs_dim or own != config.obs_ownship:
-        raise CheckpointError(fit_error(path, net["obs_dim"], config.obs_dim, own, config.obs_ownship))
+    """Refuse a checkpoint's "net" whose observation is not ``config``'s (its width ``obs_dim``,
+    which also tells the ownship's block)."""
+    if net["obs_dim"] != config.obs_dim:
+        raise CheckpointError(fit_error(path, net["obs_dim"], config.obs_dim))
 
 
 class GreedyPolicy:

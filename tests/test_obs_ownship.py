@@ -145,8 +145,12 @@ def test_a_checkpoint_flies_with_the_observation_it_was_trained_on(tmp_path):
     assert cfg.obs_ownship and cfg.obs_dim == 12 and cfg.obs_intruders == 0
     check_fits(net, cfg)
     with pytest.raises(CheckpointError, match=r"reads 12 observation features \(SimConfig obs_ownship=True, "
-                                              r"obs_intruders=0\), the simulator gives 10"):
+                                              r"obs_intruders=0\), the simulator gives 10 \(obs_ownship=False, "
+                                              r"obs_intruders=0\): fly it with SimConfig\(obs_ownship=True"):
         check_fits(net, SimConfig())
+    with pytest.raises(CheckpointError, match=r"reads 12 observation features \(SimConfig obs_ownship=True, "
+                                              r"obs_intruders=0\), the simulator gives 10 "):
+        res.policy(fe3lite.Simulator(2))              # the greedy policy alone says the same
     bad = tmp_path / "bad.pt"
     save_checkpoint(bad, build_qnet(12, 91, (8,)), {**net, "obs_ownship": "yes"})
     with pytest.raises(CheckpointError, match="net obs_ownship='yes' is invalid: must be true or false"):
