@@ -57,10 +57,11 @@ class ConstantOffset:
 
 def make_policy(args, sim_config):
     if args.checkpoint:
-        from rl.policy import CheckpointError, load_policy
+        import baselines
+        from rl.policy import CheckpointError
 
         try:
-            pol = load_policy(args.checkpoint)
+            pol = baselines.make("ddqn", checkpoint=args.checkpoint)     # as trained (shielded if it was)
         except CheckpointError as e:
             raise SystemExit(f"error: {e}") from None
         pol.__name__ = f"checkpoint:{args.checkpoint}"
@@ -98,19 +99,21 @@ def load_scenarios(args):
 
 def sim_config(args, n_intruders):
     """The simulator's config for scenarios of n_intruders intruders; the observed neighbours from
-    --obs-intruders, else from the checkpoint's observation size (10 + 8 per neighbour)."""
+    --obs-intruders, else from the checkpoint's observation size (10, + 2 with the ownship's
+    block, + 8 per neighbour)."""
     import fe3lite
 
-    k = args.obs_intruders
-    if k is None and args.checkpoint:
-        from rl.policy import CheckpointError, read_checkpoint
+    k, own = args.obs_intruders, False
+    if args.checkpoint:
+        from rl.policy import CheckpointError, obs_intruders_of, obs_ownship_of, read_checkpoint
 
         try:
             obs_dim = int(read_checkpoint(args.checkpoint)["net"]["obs_dim"])
         except CheckpointError as e:
             raise SystemExit(f"error: {e}") from None
-        k = max(0, (obs_dim - fe3lite.OBS_DIM) // 8)
-    return fe3lite.SimConfig(n_intruders=n_intruders, obs_intruders=k or 0)
+        own = obs_ownship_of(obs_dim)
+        k = obs_intruders_of(obs_dim) if k is None else k
+    return fe3lite.SimConfig(n_intruders=n_intruders, obs_intruders=k or 0, obs_ownship=own)
 
 
 def _parser():

@@ -30,6 +30,8 @@ def parser(prog="fe3lite evaluate"):
     ap.add_argument("--side", default=None, choices=("right", "left", "both"))
     ap.add_argument("--batch", type=int, default=4096, help="parallel scenarios (default 4096)")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
+    ap.add_argument("--shield", default="auto", choices=("auto", "on", "off"),
+                    help="act through the geometric shield: auto (default) as the run trained, on, or off")
     ap.add_argument("--out", default=None, help="output JSON (default: <run>/eval.json)")
     ap.add_argument("--no-outcomes", action="store_true", help="omit per-scenario outcomes from the JSON")
     ap.add_argument("--log", default=None, help="MCAP trajectory log path (default: next to --out)")
@@ -60,7 +62,7 @@ def _evaluate(args) -> int:
     from fe3lite.atomic import json_safe, write_json
     from fe3lite.config import ConfigError, SimConfig, from_dict
     from fe3lite.scenarios import ScenarioSet
-    from rl.policy import CheckpointError, GreedyPolicy, check_fits, load_qnet, read_checkpoint
+    from rl.policy import CheckpointError, GreedyPolicy, ShieldedPolicy, check_fits, load_qnet, read_checkpoint
     from rl.pools import family_params
 
     from . import progress, summary
@@ -107,7 +109,16 @@ def _evaluate(args) -> int:
         scen = fe3lite.generate(generator, count, seed=seed, params=family_params(
             generator, {"side": side}, run_cfg.get("generator_params"), sim_cfg.n_intruders))
     sim = fe3lite.Simulator(min(args.batch, len(scen)), sim_cfg, device=rt.device)
+    shielded = args.shield == "on" or (args.shield == "auto" and run_cfg.get("shield") is True)
+    if shielded:
+        from baselines.shield import ShieldConfig
+
+        shield = ShieldConfig(horizon_s=run_cfg.get("shield_horizon_s"))
+        policy = ShieldedPolicy(qnet, source=args.checkpoint, shield=shield)
+    else:
+        policy = GreedyPolicy(qnet, source=args.checkpoint)
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "scenarios": repr(scen), "generator": scen.generator,
+            "shield": ({"horizon_s": shield.horizon(sim_cfg), "margin": shield.margin} if shielded else None),
             "params": scen.params, "seed": scen.seed, "backend": rt.backend, "versions": fe3lite.runtime.versions()}
     logger = None
     if log_path is not None:
@@ -119,7 +130,7 @@ def _evaluate(args) -> int:
     bar = progress.RolloutProgress(len(scen), "evaluate" + (" + log" if logger else ""), not args.no_progress)
     t0 = time.perf_counter()
     try:
-        outcomes = rollout.run(sim, scen, GreedyPolicy(qnet, source=args.checkpoint), flyout=True, on_event=progress.chain(logger, bar))
+        outcomes = rollout.run(sim, scen, policy, flyout=True, on_event=progress.chain(logger, bar))
     finally:
         bar.close()
         if logger is not None:

@@ -15,9 +15,12 @@ class RolloutProgress:
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=total, desc=desc, unit="scenario", disable=not enabled, leave=False)
+        self.enabled = enabled
         self.done = 0
 
     def __call__(self, kind, sim, rows):
+        if not self.enabled:            # a disabled bar has no postfix; and no host sync per step for it
+            return
         if kind == "step":
             ph = sim.flags[:rows, F.phase].cpu()
             over = int(((ph != Phase.CONNECTED) & (ph != Phase.APPROACH)).sum())

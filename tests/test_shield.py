@@ -192,3 +192,27 @@ def test_a_checkpoint_flies_with_the_shield_horizon_it_was_trained_with(tmp_path
         preset("tiny", shield_horizon_s=100)
     with pytest.raises(ConfigError, match=r"TrainConfig.shield_horizon_s=-5 is invalid: must be null \(the look-ahead\)"):
         preset("tiny", shield=True, shield_horizon_s=-5)
+
+
+def test_fe3lite_evaluate_flies_a_shield_trained_checkpoint_shielded(tmp_path):
+    import json
+
+    from fe3lite_cli import evaluate as cli_evaluate
+    from rl.policy import build_qnet, save_checkpoint
+
+    torch.manual_seed(1)
+    p = tmp_path / "run" / "checkpoints" / "best.pt"
+    p.parent.mkdir(parents=True)
+    save_checkpoint(p, build_qnet(10, 91, (16,)), {"obs_dim": 10, "n_actions": 91, "hidden": [16],
+                                                   "activation": "leaky_relu"},
+                    run_config={"shield": True, "sim": {}, "val_side": "both"})
+    outs = {}
+    for mode in ("auto", "off"):
+        out = tmp_path / f"{mode}.json"
+        rc = cli_evaluate.main([str(p), "--count", "40", "--seed", "9", "--out", str(out), "--no-log", "--no-progress",
+                                "--shield", mode])
+        assert rc == 0
+        outs[mode] = json.loads(out.read_text())
+    assert outs["auto"]["shield"] == {"horizon_s": 180.0, "margin": 0.05} and outs["off"]["shield"] is None
+    assert outs["auto"]["metrics"]["nmac_count"] == 0
+    assert outs["auto"]["outcomes"] != outs["off"]["outcomes"]          # the shield changed what it flew
