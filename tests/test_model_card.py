@@ -25,7 +25,8 @@ def test_model_card_describes_the_checkpoint():
     for key in ("preset", "config", "seeds", "training_wall_s", "metrics", "measured_on", "command"):
         assert key in card, key
     ck = read_checkpoint(MODEL)
-    assert ck["run_config"] == card["config"] and card["preset"] == card["config"]["preset"] == "default"
+    assert json.loads(json.dumps(ck["run_config"])) == card["config"]            # the same, as JSON
+    assert card["preset"] == card["config"]["preset"] == "default"
     assert card["training_wall_s"] > 0
     for name in (*evalsets.NAMES, "unseen_paper", "unseen_mixed"):
         m = card["metrics"][name]
