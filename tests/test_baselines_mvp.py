@@ -134,7 +134,7 @@ def test_config_errors_name_the_field_and_allowed_values():
         MVPConfig(lookahead_s=-1.0)
     with pytest.raises(ValueError, match=r"'foo=1' is invalid: .*margin"):
         make("mvp:foo=1")
-    with pytest.raises(ValueError, match=r"unknown; available: none, mvp, exhaustive, optimal, ddqn"):
+    with pytest.raises(ValueError, match=r"unknown; available: none, mvp, exhaustive, optimal, shield, ddqn"):
         make("vo")
     assert make("mvp:margin=1.2,quantise=nearest,lookahead_s=90").config == MVPConfig(
         margin=1.2, quantise="nearest", lookahead_s=90.0)

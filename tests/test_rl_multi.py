@@ -116,7 +116,7 @@ def test_gymnasium_env_infers_and_checks_the_number_of_intruders(multi8):
     si = obs_to_si(obs, CFG)
     assert si[1] == pytest.approx(info["time_to_conflict_s"], abs=0.05)
     assert si[10] == 1.0 and 0 <= si[11] <= 180            # present, its time to conflict
-    with pytest.raises(ValueError, match=r"expected \(\.\.\., 26 \(SimConfig.obs_intruders=2\)\)"):
+    with pytest.raises(ValueError, match=r"expected \(\.\.\., 26 \(SimConfig.obs_ownship=False, obs_intruders=2\)\)"):
         obs_to_si(obs[:18], CFG)
 
 
