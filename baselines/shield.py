@@ -89,11 +89,28 @@ def safe_actions(sim, config: ShieldConfig = ShieldConfig()) -> tuple:
     return miss >= sim.config.nmac_radius_m * (1.0 + config.margin), miss
 
 
-def shielded(q: torch.Tensor, sim, config: ShieldConfig = ShieldConfig()) -> torch.Tensor:
-    """argmax of q (B, A) over each row's safe actions; the largest predicted miss where none is safe."""
-    safe, miss = safe_actions(sim, config)
+def pick(q: torch.Tensor, safe: torch.Tensor, miss: torch.Tensor) -> torch.Tensor:
+    """argmax of q (B, A) over each row's safe actions; the largest predicted miss where none is
+    safe (``safe``, ``miss``: ``safe_actions``)."""
     best = q.masked_fill(~safe, -math.inf).argmax(-1)
     return torch.where(safe.any(-1), best, miss.argmax(-1))
+
+
+def shielded(q: torch.Tensor, sim, config: ShieldConfig = ShieldConfig()) -> torch.Tensor:
+    """``pick`` on the simulator's state now."""
+    return pick(q, *safe_actions(sim, config))
+
+
+def trained_shield(run_config, mode: str = "auto") -> ShieldConfig | None:
+    """The shield a checkpoint flies with, from its run config (``TrainConfig.to_dict()``):
+    ``mode`` "on" (with the horizon it was trained with, if any), "off" (None), or "auto": on
+    only if it was trained with ``TrainConfig.shield``."""
+    if mode not in ("auto", "on", "off"):
+        raise ValueError(f"shield={mode!r} is invalid: must be 'auto', 'on' or 'off'")
+    run_config = run_config if isinstance(run_config, dict) else {}
+    if mode == "off" or (mode == "auto" and run_config.get("shield") is not True):
+        return None
+    return ShieldConfig(horizon_s=run_config.get("shield_horizon_s"))
 
 
 class NearestSafe:

@@ -35,22 +35,17 @@ class DDQN:
         ck = read_checkpoint(self.checkpoint)
         self.n_actions = ck["net"]["n_actions"]
         self.obs_dim = ck["net"]["obs_dim"]
-        self.obs_ownship = bool(ck["net"].get("obs_ownship", False))
         run_cfg = ck.get("run_config")
         sim = run_cfg.get("sim") if isinstance(run_cfg, dict) else None
         # the action table it was trained with (None: the checkpoint does not say)
         table = {k: sim[k] for k in ("max_offset_deg", "offset_step_deg") if k in sim} if isinstance(sim, dict) else {}
         self.action_table = table or None
         self.policy = load_policy(self.checkpoint, device=device)
-        # the shield: "on", "off", or "auto": as the run that trained it (TrainConfig.shield)
-        if shield not in ("auto", "on", "off"):
-            raise ValueError(f"shield={shield!r} is invalid: must be 'auto', 'on' or 'off'")
-        if shield == "auto":
-            shield = "on" if isinstance(run_cfg, dict) and run_cfg.get("shield") is True else "off"
-        from .shield import ShieldConfig
-        trained = ShieldConfig(horizon_s=run_cfg.get("shield_horizon_s")) if isinstance(run_cfg, dict) else ShieldConfig()
-        # None: unshielded; without a shield_config, the horizon it was trained with
-        self.shield = (shield_config or trained) if shield == "on" else None
+        from .shield import trained_shield
+        # None: unshielded; "auto": as the run that trained it; shield_config replaces its settings
+        self.shield = trained_shield(run_cfg, shield)
+        if self.shield is not None and shield_config is not None:
+            self.shield = shield_config
 
     def describe(self) -> dict:
         out = {"resolver": self.name, "checkpoint": self.checkpoint, "n_actions": self.n_actions}
@@ -64,10 +59,10 @@ class DDQN:
         with and it sees the observation it was trained on (``SimConfig.obs_ownship``,
         ``obs_intruders``); CheckpointError
         if that is unknown."""
-        from rl.policy import CheckpointError, check_fits, obs_intruders_of
+        from rl.policy import CheckpointError, check_fits, obs_intruders_of, obs_ownship_of
 
-        if self.obs_dim is not None and (self.obs_dim, self.obs_ownship) != (config.obs_dim, config.obs_ownship):
-            config = config.replace(obs_ownship=self.obs_ownship, obs_intruders=obs_intruders_of(self.obs_dim))
+        if self.obs_dim is not None and self.obs_dim != config.obs_dim:      # the width tells both fields
+            config = config.replace(obs_ownship=obs_ownship_of(self.obs_dim), obs_intruders=obs_intruders_of(self.obs_dim))
         check_fits({"obs_dim": self.obs_dim}, config, self.checkpoint)     # its observation
         if config.n_actions == self.n_actions:
             return config

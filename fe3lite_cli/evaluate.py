@@ -109,16 +109,15 @@ def _evaluate(args) -> int:
         scen = fe3lite.generate(generator, count, seed=seed, params=family_params(
             generator, {"side": side}, run_cfg.get("generator_params"), sim_cfg.n_intruders))
     sim = fe3lite.Simulator(min(args.batch, len(scen)), sim_cfg, device=rt.device)
-    shielded = args.shield == "on" or (args.shield == "auto" and run_cfg.get("shield") is True)
-    if shielded:
-        from baselines.shield import ShieldConfig
+    from baselines.shield import trained_shield
 
-        shield = ShieldConfig(horizon_s=run_cfg.get("shield_horizon_s"))
+    shield = trained_shield(run_cfg, args.shield)
+    if shield is not None:
         policy = ShieldedPolicy(qnet, source=args.checkpoint, shield=shield)
     else:
         policy = GreedyPolicy(qnet, source=args.checkpoint)
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "scenarios": repr(scen), "generator": scen.generator,
-            "shield": ({"horizon_s": shield.horizon(sim_cfg), "margin": shield.margin} if shielded else None),
+            "shield": ({"horizon_s": shield.horizon(sim_cfg), "margin": shield.margin} if shield else None),
             "params": scen.params, "seed": scen.seed, "backend": rt.backend, "versions": fe3lite.runtime.versions()}
     logger = None
     if log_path is not None:

@@ -149,12 +149,11 @@ class _ShieldStage(nn.Module):
 
     @torch.no_grad()
     def forward(self, action, action_value):
-        from baselines.shield import safe_actions
+        from baselines.shield import pick, safe_actions
 
         safe, miss = safe_actions(self.sim, self.shield)
-        q = action_value.reshape(safe.shape)
         a = action.reshape(-1).long()
-        best = torch.where(safe.any(-1), q.masked_fill(~safe, -float("inf")).argmax(-1), miss.argmax(-1))
+        best = pick(action_value.reshape(safe.shape), safe, miss)
         ok = safe.gather(1, a.clamp(0, safe.shape[1] - 1)[:, None])[:, 0]
         return torch.where(ok, a, best).reshape(action.shape).to(action.dtype)
 
