@@ -358,10 +358,6 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         self._build(1, scenarios, config, params, generator, max_no_conflict_skips)
         self._renderer = None
         if render_mode == "rgb_array":
-            if self.config.n_intruders > 1:
-                raise ValueError(f"render_mode='rgb_array' draws one intruder; with config.n_intruders="
-                                 f"{self.config.n_intruders} write MCAP logs (fe3lite.tracklog) and open them with "
-                                 "viewer/")
             from .gym_render import EncounterRenderer
 
             self._renderer = EncounterRenderer(self.config.nmac_radius_m, self.config.lookahead_s)
@@ -399,7 +395,7 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         self._episode_over = False
         self._has_reset = True
         if self._renderer is not None:
-            self._renderer.reset(state[0])
+            self._renderer.reset(state[0], **self._render_intruders())
         return obs[0], info
 
     def _check_action(self, action) -> int:
@@ -431,8 +427,15 @@ class Fe3liteGymEnv(_Core, gymnasium.Env):
         if self._renderer is not None:
             outcome = ("NMAC" if info["nmac"] else "resolved" if info["resolved"] else
                        "truncated" if truncated else "")
-            self._renderer.record(state[0], outcome)
+            self._renderer.record(state[0], outcome, **self._render_intruders())
         return obs[0], reward, terminated, truncated, info
+
+    def _render_intruders(self) -> dict:
+        """The renderer's intruder arguments: every intruder and the primary with the
+        multi-intruder simulator, none with the pairwise one (its state carries the intruder)."""
+        if not hasattr(self.sim, "intruders"):
+            return {}
+        return {"intruders": self.sim.intruders[0].cpu().numpy(), "primary": int(self.sim.primary[0])}
 
     def render(self):
         """``rgb_array`` mode: an (H, W, 3) uint8 frame of the encounter (see ``rl/gym_render.py``);

@@ -108,8 +108,6 @@ def test_gymnasium_env_infers_and_checks_the_number_of_intruders(multi8):
         Fe3liteGymEnv(config=CFG, generator="multi", params={"n_intruders": 3})
     with pytest.raises(ValueError, match=r"generator='paper' makes pairwise scenarios, config.n_intruders=4"):
         Fe3liteGymEnv(config=CFG)
-    with pytest.raises(ValueError, match=r"render_mode='rgb_array' draws one intruder"):
-        Fe3liteGymEnv(config=CFG, generator="multi", render_mode="rgb_array")
     # obs_to_si: the neighbour blocks in SI units, with the config's width
     env = Fe3liteGymEnv(config=CFG, generator="multi")
     obs, info = env.reset(seed=1)
