@@ -88,7 +88,7 @@ class TrainConfig:
                                          # validating and, by default, when the checkpoint flies
     shield_horizon_s: float | None = None  # the shield's horizon (None: the simulator's look-ahead)
     # simulator and reward (docs/spec.md §2-4)
-    sim: SimConfig = field(default_factory=SimConfig)
+    sim: SimConfig = field(default_factory=lambda: SimConfig(reward=RewardConfig.named("paper")))
     # outputs
     validate_with_flyout: bool = True    # validation also flies out, measuring post-resolution separation
     log_tracks: bool = True              # write runs/<name>/val_tracks.mcap: the final validation's tracks
@@ -257,7 +257,7 @@ PRESETS = {
                     demo_margin=0.1, demo_weight=10.0, pretrain_updates=20_000, dagger_states=4096,
                     label_fraction=0.5, shield=True, sim=SimConfig(obs_ownship=True)),
     "tiny": dict(train_scenarios=8, val_scenarios=4, epochs=2, updates_per_step=2, batch_size=32, replay_size=4096,
-                 warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3),
+                 warmup_transitions=32, eps_anneal_transitions=1000, lr=1e-3, sim=SimConfig()),
     "multi-quick": dict(generator="multi", train_scenarios=256, train_side="both", val_scenarios=100, val_side="both",
                         epochs=3, updates_per_step=8, lr=1e-4, batch_size=256, eps_end=0.1,
                         eps_anneal_transitions=100_000, replay_size=200_000,

@@ -4,6 +4,7 @@ text, and the shared-buffer table derived from fe3lite.layout (docs/protocol.md)
 import os
 import subprocess
 
+import numpy as np
 import pytest
 
 from fe3lite.ipc import channel as C
@@ -114,3 +115,13 @@ def test_protocol_doc_matches_the_code():
     buffers = re.findall(r"^\| \d \| `(\w+)` \| (\w+) \|", doc, re.M)
     assert buffers == [(b.name, b.dtype) for b in P.buffer_table(1)]
     assert f"multiple of **{P.ALIGN} bytes**" in doc and f"multiple of **{P.PAGE}**" in doc
+    # the shapes and the worked B = 150 offsets
+    table = P.buffer_table(150)
+    shapes = re.findall(r"^\| \d \| `\w+` \| \w+ \| \(([^)]*)\) \|", doc, re.M)
+    assert shapes[0] == f"{table[0].shape[0]},"
+    for b in table:
+        size = int(np.prod(b.shape)) * np.dtype(b.dtype).itemsize
+        at = f"{b.name} {b.offset} ({size} bytes)" if b.name == "params" else f"{b.name} {b.offset} ({size})"
+        assert at in " ".join(doc.split()), at
+    end = table[-1].offset + int(np.prod(table[-1].shape))
+    assert f"`total_bytes` {-(-end // P.PAGE) * P.PAGE}." in " ".join(doc.split())

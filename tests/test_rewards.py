@@ -9,7 +9,7 @@ import torch
 import fe3lite
 from fe3lite.config import REWARDS, ConfigError, RewardConfig, SimConfig, from_dict, to_dict
 from fe3lite.layout import F, S
-from rl.config import apply_overrides, preset
+from rl.config import TrainConfig, apply_overrides, preset
 
 
 def test_paper_reward_is_table_3():
@@ -38,6 +38,8 @@ def test_default_reward_is_energy_and_names_round_trip():
 
 def test_presets_and_overrides_select_rewards_by_name():
     assert preset("paper").sim.reward == RewardConfig.named("paper")
+    assert TrainConfig() == preset("paper")                 # the defaults are the paper preset, reward included
+    assert preset("tiny").sim.reward == preset("default").sim.reward == RewardConfig.named("energy")
     assert preset("quick").sim.reward == RewardConfig.named("paper-km")
     cfg = apply_overrides(preset("paper"), ["sim.reward=energy", "sim.reward.w_nmac=-20"])
     assert cfg.sim.reward == RewardConfig.named("energy", w_nmac=-20.0)
