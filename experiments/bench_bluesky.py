@@ -287,4 +287,6 @@ def _print_summary(record):
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_bluesky.py"))

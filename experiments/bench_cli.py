@@ -25,6 +25,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats={args.repeats} is invalid: must be >= 1")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     times = {k: [] for k in COMMANDS}
     banner = {}
@@ -48,4 +50,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_cli.py"))

@@ -138,9 +138,11 @@ def main():
     ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",") if s]
-    if not sizes or min(sizes) < 1 or min(args.repeats, args.steps, args.stagger, args.pings) < 1:
-        ap.error("--sizes must list positive ints; --repeats, --steps, --stagger and --pings must be >= 1")
+    from fe3lite import cli
+
+    sizes = cli.int_list(ap, args.sizes, "--sizes")
+    if args.seed < 0 or min(args.repeats, args.steps, args.stagger, args.pings) < 1:
+        ap.error("--repeats, --steps, --stagger and --pings must be >= 1; --seed >= 0")
     if min(args.server_spin_us, args.client_spin_us) < 0:
         ap.error("--server-spin-us and --client-spin-us must be >= 0")
     torch.set_num_threads(1)
@@ -251,4 +253,6 @@ def run_all(args, sizes, backend, fifo_dir):
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_ipc.py"))

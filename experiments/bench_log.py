@@ -35,7 +35,10 @@ def main(argv=None):
     ap.add_argument("--intruders", type=int, default=1, metavar="K",
                     help="intruders per scenario (1: the 'paper' family; K > 1: the 'multi' family)")
     args = ap.parse_args(argv)
-    counts = [int(c) for c in args.counts.split(",")]
+    from fe3lite import cli
+
+    counts = cli.int_list(ap, args.counts, "--counts")
+    cli.at_least(ap, repeats=(args.repeats, 1), seed=(args.seed, 0), intruders=(args.intruders, 1))
 
     import torch
 
@@ -98,4 +101,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_log.py"))

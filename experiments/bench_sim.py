@@ -18,6 +18,7 @@ Prints a table, then one JSON line with the machine, backend, versions and the n
 import argparse
 import json
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -162,7 +163,10 @@ def main():
     ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",") if s]
+    from fe3lite import cli
+
+    sizes = cli.int_list(ap, args.sizes, "--sizes")
+    cli.at_least(ap, twin_rows=(args.twin_rows, 1), seed=(args.seed, 0))
     try:
         ks = [int(k) for k in args.intruders.split(",") if k]
     except ValueError:
@@ -231,4 +235,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_sim.py"))

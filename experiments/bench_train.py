@@ -30,6 +30,10 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     args = ap.parse_args(argv)
+    from fe3lite import cli
+
+    cli.at_least(ap, updates=(args.updates, 1), repeats=(args.repeats, 1), envs=(args.envs, 1),
+                 collector_steps=(args.collector_steps, 1), threads=(args.threads, 1))
 
     import torch
     from tensordict import TensorDict
@@ -105,4 +109,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "bench_train.py"))

@@ -38,6 +38,7 @@ import torch
 import baselines
 from baselines import evaluate
 from fe3lite import atomic, cli, evalsets, rollout, runtime
+from fe3lite.config import ConfigError
 
 DEFAULT_RESOLVERS = ("none", "mvp", "exhaustive", "optimal", "shield")
 
@@ -114,6 +115,13 @@ def parse_args(argv=None):
         p.error(f"--count={args.count} is invalid: must be >= 1")
     if args.batch_size < 1:
         p.error(f"--batch-size={args.batch_size} is invalid: must be >= 1")
+    if args.threads < 1:
+        p.error(f"--threads={args.threads} is invalid: must be >= 1")
+    if args.baselines_from is not None:
+        try:
+            _read_baselines_file(args.baselines_from)
+        except ValueError as e:
+            p.error(str(e))
     try:
         cli.output_dir(args.out, "--out")
     except cli.OutputError as e:
@@ -292,19 +300,44 @@ def plots(results, runs_by_set, out_dir):
     plt.close(fig)
 
 
+def _read_baselines_file(directory) -> dict:
+    """compare.json of an earlier comparison's --out folder; ValueError naming what is wrong."""
+    path = os.path.join(directory, "compare.json")
+    if not os.path.isdir(directory):
+        raise ValueError(f"--baselines-from {directory}: not a directory (give an earlier compare.py --out folder)")
+    try:
+        with open(path) as f:
+            old = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"--baselines-from {directory}: no compare.json there (give an earlier compare.py "
+                         "--out folder)") from None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--baselines-from {path}: not a readable compare.json ({type(e).__name__}: {e})") from None
+    if (not isinstance(old, dict) or not isinstance(old.get("sets"), dict)
+            or not isinstance(old.get("resolvers"), (dict, list))):
+        raise ValueError(f"--baselines-from {path}: not a compare.py result (it needs 'sets' and 'resolvers')")
+    return old
+
+
 def _load_baselines(directory, set_name, es):
     """(summary rows, {spec: Run}) of an earlier comparison on the same set. The Runs carry the
     per-scenario outcomes (enough to be energy references); their end-of-episode path is not
     saved, so they count every fly-out as valid (the exhaustive and optimal searches never pick
     an invalid one)."""
-    with open(os.path.join(directory, "compare.json")) as f:
-        old = json.load(f)
+    old = _read_baselines_file(directory)
     if set_name not in old["sets"]:
-        raise SystemExit(f"--baselines-from {directory}: set {set_name!r} is not in its compare.json")
+        raise ConfigError(f"--baselines-from {directory}: set {set_name!r} is not in its "
+                         f"compare.json (it holds {sorted(old['sets'])})")
     block = old["sets"][set_name]
-    if (block["evalset"]["count"], block["evalset"]["seed"]) != (len(es), es.scenarios.seed):
-        raise SystemExit(f"--baselines-from {directory}: set {set_name!r} differs (count/seed)")
-    arrays = np.load(os.path.join(directory, f"outcomes_{set_name}.npz"))
+    ev = block.get("evalset", {}) if isinstance(block, dict) else {}
+    if (ev.get("count"), ev.get("seed")) != (len(es), es.scenarios.seed):
+        raise ConfigError(f"--baselines-from {directory}: set {set_name!r} differs: it has "
+                         f"count {ev.get('count')}, seed {ev.get('seed')}; this run {len(es)}, {es.scenarios.seed}")
+    npz = os.path.join(directory, f"outcomes_{set_name}.npz")
+    if not os.path.isfile(npz):
+        raise ConfigError(f"--baselines-from {directory}: {os.path.basename(npz)} is missing "
+                         "(the per-scenario outcomes a reused row needs)")
+    arrays = np.load(npz)
     sc = es.scenarios
     length = np.hypot(sc.column("own_xd") - sc.column("own_x0"), sc.column("own_yd") - sc.column("own_y0"))
     rows, runs = {}, {}
@@ -406,7 +439,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    from rl.policy import CheckpointError
+    from fe3lite_cli.main import run_script
 
-    # bad input (a checkpoint that cannot act or does not fit the simulator): one line, exit 2
-    sys.exit(cli.run(main, "compare.py", errors=(CheckpointError,)))
+    sys.exit(run_script(main, "compare.py"))

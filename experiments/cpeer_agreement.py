@@ -98,4 +98,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "cpeer_agreement.py"))

@@ -11,9 +11,11 @@ and aircraft-steps per second. ``--out`` also writes it (atomically).
 
 import argparse
 import json
+import os
+import sys
 import time
 
-from fe3lite import atomic, dense, runtime
+from fe3lite import atomic, cli, dense, runtime
 from fe3lite.config import ConfigError, to_dict
 
 
@@ -33,6 +35,9 @@ def _parser():
     return p
 
 
+MAX_MINUTES = 7 * 24 * 60.0     # a week of simulated time
+
+
 def main(argv=None):
     args = _parser().parse_args(argv)
     try:
@@ -40,8 +45,21 @@ def main(argv=None):
         traffic = dense.TrafficConfig(n_aircraft=args.n, density_per_km2=args.density, seed=args.seed)
     except ConfigError as e:
         raise SystemExit(f"dense_traffic: {e}") from None
-    if not args.minutes > 0:
-        raise SystemExit(f"dense_traffic: --minutes {args.minutes} is invalid: must be > 0")
+    if not 0 < args.minutes <= MAX_MINUTES:
+        raise SystemExit(f"dense_traffic: --minutes {args.minutes} is invalid: must be in (0, {MAX_MINUTES:g}] "
+                         "(simulated minutes)")
+    if args.log_sample < 1 or args.log_every < 1:
+        raise SystemExit(f"dense_traffic: --log-sample {args.log_sample} / --log-every {args.log_every} is invalid: "
+                         "both must be >= 1")
+    try:                                # where the results go is checked before the simulation runs
+        if args.out:
+            cli.output_file(args.out, "--out")
+        if args.log:
+            cli.output_file(args.log, "--log")
+            if args.out and os.path.abspath(args.out) == os.path.abspath(args.log):
+                raise cli.OutputError(f"--log {args.log}: is the --out file; give them different names")
+    except cli.OutputError as e:
+        raise SystemExit(f"dense_traffic: {e}") from None
     policy = None
     if args.resolver == "policy":
         if not args.checkpoint:
@@ -85,4 +103,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "dense_traffic.py"))

@@ -19,6 +19,7 @@ Prints a table, then one JSON line with the machine, backend, versions and the n
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
@@ -143,4 +144,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "float32_drift.py"))

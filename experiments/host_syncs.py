@@ -59,4 +59,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "host_syncs.py"))

@@ -58,12 +58,8 @@ class ConstantOffset:
 def make_policy(args, sim_config):
     if args.checkpoint:
         import baselines
-        from rl.policy import CheckpointError
 
-        try:
-            pol = baselines.make("ddqn", checkpoint=args.checkpoint)     # as trained (shielded if it was)
-        except CheckpointError as e:
-            raise SystemExit(f"error: {e}") from None
+        pol = baselines.make("ddqn", checkpoint=args.checkpoint)     # as trained (shielded if it was)
         pol.__name__ = f"checkpoint:{args.checkpoint}"
         return pol
     spec = args.policy
@@ -105,13 +101,14 @@ def sim_config(args, n_intruders):
 
     k, own = args.obs_intruders, False
     if args.checkpoint:
-        from rl.policy import CheckpointError, obs_intruders_of, obs_ownship_of, read_checkpoint
+        from rl.policy import obs_intruders_of, obs_ownship_of, read_checkpoint
 
-        try:
-            obs_dim = int(read_checkpoint(args.checkpoint)["net"]["obs_dim"])
-        except CheckpointError as e:
-            raise SystemExit(f"error: {e}") from None
+        obs_dim = int(read_checkpoint(args.checkpoint)["net"]["obs_dim"])    # CheckpointError: one line, exit 2
         own = obs_ownship_of(obs_dim)
+        if k is not None and k != obs_intruders_of(obs_dim):
+            raise fe3lite.ConfigError(f"--obs-intruders {k}: the checkpoint reads {obs_dim} observation features, "
+                                      f"which is obs_intruders={obs_intruders_of(obs_dim)}; leave --obs-intruders "
+                                      "out with --checkpoint")
         k = obs_intruders_of(obs_dim) if k is None else k
     return fe3lite.SimConfig(n_intruders=n_intruders, obs_intruders=k or 0, obs_ownship=own)
 
@@ -154,7 +151,7 @@ def _parser():
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import fe3lite
-    from fe3lite import rollout, tracklog
+    from fe3lite import cli, rollout, tracklog
 
     try:
         origin = tuple(float(v) for v in args.origin.split(","))
@@ -165,6 +162,15 @@ def main(argv=None) -> int:
     try:
         scen = load_scenarios(args)
     except fe3lite.ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.command == "eval" and (args.batch < 1 or (args.max_scenarios is not None and args.max_scenarios < 0)):
+        print(f"error: --batch {args.batch} / --max-scenarios {args.max_scenarios} is invalid: --batch must be >= 1, "
+              "--max-scenarios >= 0", file=sys.stderr)
+        return 2
+    try:
+        cli.output_file(args.out, "--out")
+    except cli.OutputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.command == "live" and not 0 <= args.scenario_index < len(scen):
@@ -224,4 +230,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "log_tracks.py"))

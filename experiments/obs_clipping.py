@@ -91,4 +91,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "obs_clipping.py"))

@@ -32,7 +32,7 @@ import torch  # noqa: E402
 import baselines  # noqa: E402
 import fe3lite  # noqa: E402
 from baselines import evaluate  # noqa: E402
-from fe3lite import atomic, evalsets, runtime  # noqa: E402
+from fe3lite import atomic, cli, evalsets, runtime  # noqa: E402
 from fe3lite.config import SimConfig  # noqa: E402
 
 UNSEEN = {
@@ -61,13 +61,26 @@ def _clean(x):
     return x
 
 
+def _read_dict(path, what):
+    """A JSON object from ``path``; ValueError naming the file and what it should be."""
+    try:
+        with open(path) as f:
+            obj = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: not a {what} (a JSON object), got a JSON {type(obj).__name__}")
+    return obj
+
+
 def pick(runs):
     """The run with the best own validation: (strict %, -dE_t) of its best epoch."""
     scored = []
     for r in runs:
-        with open(os.path.join(r, "final.json")) as f:
-            final = json.load(f)
+        final = _read_dict(os.path.join(r, "final.json"), "final.json of a training run")
         best = final.get("best") or {}
+        if not isinstance(best, dict):
+            raise ValueError(f"{os.path.join(r, 'final.json')}: 'best' must be an object of metrics")
         strict = best.get("eval/deconflicted_strict_pct", final.get("deconflicted_strict_pct")) or 0.0
         energy = best.get("eval/extra_energy_mean_kj", final.get("extra_energy_mean_kj"))
         scored.append(((strict, -(energy if energy is not None else math.inf)), r, final))
@@ -86,21 +99,41 @@ def main(argv=None):
     p.add_argument("--compare", default=None, help="a compare.json whose --ddqn list holds the shipped checkpoint: "
                    "its results are copied for the sets it covers instead of measured again")
     args = p.parse_args(argv)
+    # everything is checked before any work: the shipped model is replaced only at the end,
+    # together with its card, once every set has been measured
     for r in args.runs:
-        if not os.path.isfile(os.path.join(r, "final.json")):
-            p.error(f"{r}: no final.json (not a finished run)")
-    torch.set_num_threads(1)
-    rt = runtime.init()
-    run, final = pick(args.runs)
+        for name in ("final.json", "config.json"):
+            if not os.path.isfile(os.path.join(r, name)):
+                p.error(f"{r}: no {name} (not a finished training run)")
+    known = [*evalsets.NAMES, *UNSEEN]
+    for name in args.sets:
+        if name not in known:
+            p.error(f"--sets: {name!r} is unknown; available: {', '.join(known)}")
+    if args.count is not None and args.count < 1:
+        p.error(f"--count={args.count} is invalid: must be >= 1")
+    try:
+        run, final = pick(args.runs)
+        config = _read_dict(os.path.join(run, "config.json"), "config.json of a training run")
+        cmp = _read_dict(args.compare, "compare.json") if args.compare else None
+        prev = _read_dict(args.reuse_card, "model card") if args.reuse_card else None
+    except ValueError as e:
+        p.error(str(e))
     ck = os.path.join(run, "checkpoints", "best.pt")
     if not os.path.isfile(ck):
         ck = os.path.join(run, "checkpoints", "last.pt")
-    with open(os.path.join(run, "config.json")) as f:
-        config = json.load(f)
-    os.makedirs(args.models, exist_ok=True)
-    model = os.path.join(args.models, "default.pt")
-    with atomic.atomic_path(model, suffix=".pt") as tmp:
-        shutil.copyfile(ck, tmp)
+    if not os.path.isfile(ck):
+        p.error(f"{run}: no checkpoints/best.pt or checkpoints/last.pt")
+    missing = [k for k in ("preset", "seed", "train_seed", "train_mix", "val_seed") if k not in config]
+    if missing:
+        p.error(f"{os.path.join(run, 'config.json')}: lacks {missing} (not a training run's config)")
+    try:
+        cli.output_dir(args.models, "--models")
+        cli.output_file(os.path.join(args.models, "default.pt"), "--models")
+    except cli.OutputError as e:
+        p.error(str(e))
+    torch.set_num_threads(1)
+    rt = runtime.init()
+    model = ck                          # measured from the run's checkpoint; copied to --models at the end
     seen = {"train_seed": config["train_seed"], "train_mix": config["train_mix"], "val_seed": config["val_seed"]}
     if config.get("train_mix") in ("mixed", "mixed-late"):
         from rl.pools import part_seeds
@@ -108,9 +141,9 @@ def main(argv=None):
         seen["train_pool_seeds"] = part_seeds(config["train_seed"], config["train_mix"])
     metrics = {}
     t0 = time.perf_counter()
-    if args.compare:
-        with open(args.compare) as f:
-            cmp = json.load(f)
+    if cmp is not None:
+        if not isinstance(cmp.get("sets"), dict):
+            p.error(f"--compare: {args.compare} is not a compare.py result (no 'sets')")
         for name, block in cmp["sets"].items():
             seeds = [os.path.realpath(x) for x in block["ddqn_seeds"]]
             if os.path.realpath(ck) not in seeds:
@@ -121,12 +154,12 @@ def main(argv=None):
             for spec in ("exhaustive", "mvp", "optimal"):
                 if spec in block["summary"]:
                     metrics[name][spec] = {m: block["summary"][spec].get(m) for m in METRICS}
-    if args.reuse_card:                 # sets measured by an earlier call for the same checkpoint
-        with open(args.reuse_card) as f:
-            prev = json.load(f)
+    if prev is not None:                # sets measured by an earlier call for the same checkpoint
         if prev.get("source_run") != os.path.basename(os.path.normpath(run)) or prev.get("checkpoint") != \
                 os.path.basename(ck):
             p.error(f"--reuse-card: {args.reuse_card} describes another checkpoint")
+        if not isinstance(prev.get("metrics"), dict):
+            p.error(f"--reuse-card: {args.reuse_card} has no 'metrics' object (not a model card)")
         for name, m in prev["metrics"].items():
             metrics.setdefault(name, {**m, "source": args.reuse_card})
     for name in args.sets:
@@ -154,10 +187,14 @@ def main(argv=None):
                         "wall_s": time.perf_counter() - t0},
         "command": "experiments/ship_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
+    with atomic.atomic_path(os.path.join(args.models, "default.pt"), suffix=".pt") as tmp:
+        shutil.copyfile(ck, tmp)
     atomic.write_json(os.path.join(args.models, "default.json"), _clean(card))
     print(json.dumps({"shipped": run, "checkpoint": ck}))
     return card
 
 
 if __name__ == "__main__":
-    main()
+    from fe3lite_cli.main import run_script
+
+    sys.exit(run_script(main, "ship_model.py"))

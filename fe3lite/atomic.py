@@ -3,6 +3,9 @@
 Everything is written to a temporary file in the destination's folder, flushed and fsynced,
 given the permissions of a normally created file (mkstemp makes 0600), then renamed over the
 destination; on any error the temporary file is removed and the destination is untouched.
+A destination that exists and is not a regular file (a directory, a device such as
+``/dev/null``, a FIFO) is refused with ``NotARegularFile`` before anything is written: renaming
+over it would replace it.
 """
 
 import json
@@ -10,6 +13,18 @@ import math
 import os
 import tempfile
 from contextlib import contextmanager
+
+
+class NotARegularFile(ValueError):
+    """The destination of an atomic write exists and is not a regular file."""
+
+
+def check_destination(path):
+    """Raise NotARegularFile unless ``path`` is missing or a regular file (a symlink to one counts)."""
+    p = os.fspath(path)
+    if os.path.lexists(p) and not os.path.isfile(p):
+        kind = "a directory" if os.path.isdir(p) else "not a regular file (a device, FIFO, socket or dangling link)"
+        raise NotARegularFile(f"{p}: exists and is {kind}; results are written only to regular files")
 
 
 def _publish(tmp, path):
@@ -26,6 +41,7 @@ def atomic_path(path, suffix=""):
     For writers that want a file name (``np.savez``, ``fig.savefig``); ``suffix`` keeps the
     extension such writers look at."""
     path = os.fspath(path)
+    check_destination(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)

@@ -34,12 +34,19 @@ class Runtime:
 _runtime = None
 
 
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run here (e.g. arch='cuda' on a machine without a GPU)."""
+
+
 def init(arch: str = "auto", *, cpu_threads: int | None = None, debug: bool = False) -> Runtime:
     """Initialise Taichi for this process (idempotent) and return the backend in use."""
     global _runtime
     if arch not in _ARCHES:
         raise ValueError(f"arch={arch!r} is invalid: must be one of {_ARCHES}")
     env_arch = os.environ.get("FE3LITE_ARCH")
+    if cpu_threads is not None and (not isinstance(cpu_threads, int) or isinstance(cpu_threads, bool)
+                                    or not 1 <= cpu_threads <= 1024):
+        raise ValueError(f"cpu_threads={cpu_threads!r} is invalid: must be an int in 1..1024 (or None: all cores)")
     if arch == "auto" and env_arch:
         if env_arch not in _ARCHES:
             raise ValueError(f"FE3LITE_ARCH={env_arch!r} is invalid: must be one of {_ARCHES}")
@@ -48,7 +55,7 @@ def init(arch: str = "auto", *, cpu_threads: int | None = None, debug: bool = Fa
     if want == "auto":
         want = "cuda" if torch.cuda.is_available() else "cpu"
     if want == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("arch='cuda' requested but torch sees no CUDA device; use arch='cpu' or 'auto'")
+        raise BackendUnavailable("arch='cuda' requested but torch sees no CUDA device; use arch='cpu' or 'auto'")
     if _runtime is not None:
         if want != _runtime.backend:
             raise RuntimeError(f"Taichi is already running on {_runtime.backend!r} in this process; "

@@ -40,6 +40,8 @@ def main(argv=None, prog="python -m fe3lite.serve") -> int:
         v = getattr(args, name)
         if v is not None and not v > 0:
             ap.error(f"--{name.replace('_', '-')}={v} is invalid: must be > 0")
+    if args.cpu_threads is not None and not 1 <= args.cpu_threads <= 1024:
+        ap.error(f"--cpu-threads={args.cpu_threads} is invalid: must be in 1..1024 (or leave it out: all cores)")
     import torch
 
     from . import runtime

@@ -53,24 +53,41 @@ def load(where: str):
 
 
 def _call(main, argv, prog):
-    """Run a command's main with its own program name in usage lines where it accepts one."""
+    """Run a command's main with its own program name in usage lines where it accepts one.
+    A main that takes no argument reads ``sys.argv`` (set to ``[prog, *argv]`` for the call)."""
     import inspect
 
     try:
-        accepts_prog = "prog" in inspect.signature(main).parameters
+        params = inspect.signature(main).parameters
     except (TypeError, ValueError):
-        accepts_prog = False
-    if accepts_prog:
+        params = {"argv": None}
+    if "prog" in params:
         return main(argv, prog=prog)
     module = sys.modules.get(getattr(main, "__module__", ""))
     if module is not None and isinstance(getattr(module, "PROG", None), str):
         module.PROG = prog          # a module that names its program in PROG (viewer)
-    old = sys.argv[0]
-    sys.argv[0] = prog              # argparse's default prog
+    old = sys.argv
+    sys.argv = [prog, *argv] if not params else [prog, *old[1:]]    # argparse's default prog (and args)
     try:
-        return main(argv)
+        return main(argv) if params else main()
     finally:
-        sys.argv[0] = old
+        sys.argv = old
+
+
+def _user_errors() -> tuple:
+    """The RL and logging layers' user-error classes that every command reports as one line
+    (fe3lite.cli.run), of the modules that were imported (one not imported raised nothing)."""
+    found = (getattr(sys.modules.get(m), c, None) for m, c in (("rl.policy", "CheckpointError"),
+                                                               ("fe3lite.tracklog", "TrackLogError")))
+    return tuple(c for c in found if c is not None)
+
+
+def run_script(main, prog: str) -> int:
+    """What ``python experiments/NAME.py`` runs: ``main`` on ``sys.argv[1:]`` with the one-line
+    user errors of every ``fe3lite`` command (``fe3lite.cli.run``)."""
+    from fe3lite import cli
+
+    return cli.run(lambda a: _call(main, a, prog), prog, errors=_user_errors, argv=sys.argv[1:])
 
 
 def main(argv=None) -> int:
@@ -105,8 +122,9 @@ def main(argv=None) -> int:
     except CommandUnavailable as e:
         print(f"fe3lite {name}: error: {e}", file=sys.stderr)
         return 2
-    rc = _call(fn, rest, prog)
-    return int(rc or 0)
+    from fe3lite import cli
+
+    return cli.run(lambda a: _call(fn, a, prog), prog, errors=_user_errors, argv=rest)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,16 @@ from pathlib import Path
 from fe3lite.config import ConfigError, RewardConfig, SimConfig, from_dict, to_dict
 
 
+SEED_LIMIT = 2 ** 63 - 1         # torch and NumPy seeds are 64-bit
+MAX_SCENARIOS = 10_000_000       # as fe3lite.generate
+MAX_LAYERS, MAX_WIDTH = 64, 16_384
+# upper bounds of the int fields (what the seeding, the scenario generator and memory allow)
+_INT_CAPS = {"seed": SEED_LIMIT, "train_seed": SEED_LIMIT, "val_seed": SEED_LIMIT,
+             "train_scenarios": MAX_SCENARIOS, "val_scenarios": MAX_SCENARIOS, "pool_scenarios": MAX_SCENARIOS,
+             "demo_scenarios": MAX_SCENARIOS, "replay_size": 100_000_000, "batch_size": 1_000_000,
+             "warmup_transitions": 100_000_000, "num_envs": MAX_SCENARIOS, "torch_threads": 1024}
+
+
 def _bad(name, value, allowed):
     raise ConfigError(f"TrainConfig.{name}={value!r} is invalid: must be {allowed}")
 
@@ -101,8 +111,9 @@ class TrainConfig:
                 "eps_anneal_transitions": 1, "torch_threads": 0}
         for k, lo in ints.items():
             v = getattr(self, k)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                _bad(k, v, f"an int >= {lo}")
+            hi = _INT_CAPS.get(k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
+                _bad(k, v, f"an int >= {lo}" if hi is None else f"an int in {lo}..{hi:_}".replace("_", ","))
         if self.device not in ("cpu", "cuda", "auto"):
             _bad("device", self.device, "'cpu', 'cuda' or 'auto'")
         for k in ("train_side", "val_side"):
@@ -126,8 +137,9 @@ class TrainConfig:
             _bad("train_mix", self.train_mix, "'paper', 'mixed' or 'mixed-late'")
         for k in ("pool_scenarios", "demo_scenarios", "pretrain_updates"):
             v = getattr(self, k)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                _bad(k, v, "an int >= 0")
+            hi = _INT_CAPS.get(k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0 or (hi is not None and v > hi):
+                _bad(k, v, "an int >= 0" if hi is None else f"an int in 0..{hi:_}".replace("_", ","))
         if self.demo_scenarios > max(self.pool_scenarios, self.train_scenarios):
             _bad("demo_scenarios", self.demo_scenarios, "<= the training scenarios (pool_scenarios or train_scenarios)")
         if not (isinstance(self.demo_fraction, (int, float)) and 0 <= self.demo_fraction < 1):
@@ -162,8 +174,9 @@ class TrainConfig:
         if self.activation not in ("leaky_relu", "relu", "tanh"):
             _bad("activation", self.activation, "'leaky_relu', 'relu' or 'tanh'")
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
-        if not isinstance(hidden, tuple) or not hidden or not all(isinstance(h, int) and h > 0 for h in hidden):
-            _bad("hidden", self.hidden, "a non-empty list of positive ints")
+        if (not isinstance(hidden, tuple) or not 1 <= len(hidden) <= MAX_LAYERS
+                or not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= MAX_WIDTH for h in hidden)):
+            _bad("hidden", self.hidden, f"a list of 1..{MAX_LAYERS} layer widths, each an int in 1..{MAX_WIDTH:,}")
         object.__setattr__(self, "hidden", hidden)
         if self.batch_size > self.replay_size:
             _bad("batch_size", self.batch_size, f"<= replay_size ({self.replay_size})")

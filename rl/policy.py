@@ -182,8 +182,12 @@ def save_checkpoint(path, qnet, net_spec: dict, **extra):
 
 def read_checkpoint(path, map_location="cpu") -> dict:
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise CheckpointError(f"{path}: is a directory; give a checkpoint file (e.g. {path}/checkpoints/best.pt)")
     if not os.path.isfile(path):
         raise CheckpointError(f"{path}: no such checkpoint file")
+    if os.path.getsize(path) == 0:
+        raise CheckpointError(f"{path}: is empty (0 bytes), not a checkpoint")
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files

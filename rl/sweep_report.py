@@ -63,7 +63,19 @@ def read_csv(space: Space, path) -> list:
     taken from the space (exact types), others parsed as JSON where they parse."""
     points = {pt["point"]: pt for pt in space.points()}
     rows = []
-    for r in csv.DictReader(open(path)):
+    with open(path, newline="") as f:
+        table = list(csv.DictReader(f))
+    need = ("trial", "point", "seed", "status", "epochs")
+    for n, r in enumerate(table, start=2):
+        missing = [k for k in need if r.get(k) in (None, "")]
+        if missing:
+            raise ValueError(f"{path}: line {n} lacks {missing} (not a sweep's results.csv)")
+        for k in ("point", "seed", "epochs"):
+            try:
+                int(r[k])
+            except ValueError:
+                raise ValueError(f"{path}: line {n}: {k}={r[k]!r} is not an int") from None
+    for r in table:
         row = {}
         for k, v in r.items():
             if k in ("trial", "status", "varied", "error"):

@@ -36,7 +36,7 @@ import numpy as np
 
 from fe3lite.config import ConfigError
 
-from .config import PRESETS, TrainConfig, apply_overrides, preset
+from .config import MAX_SCENARIOS, PRESETS, SEED_LIMIT, TrainConfig, apply_overrides, preset
 
 DISTRIBUTIONS = ("grid", "choice", "uniform", "loguniform")
 DESIGNS = ("product", "one_at_a_time")
@@ -186,8 +186,12 @@ def load(path) -> Space:
         text = path.read_text()
     except OSError as e:
         raise SpaceError(f"{path}: cannot read the space file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise SpaceError(f"{path}: not a text (UTF-8) file; a space file is YAML") from None
     try:
         data = yaml.safe_load(text)
+    except RecursionError:
+        raise SpaceError(f"{path}: nested too deeply to be a space file") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
@@ -232,8 +236,8 @@ def from_dict(data, path: str = "<space>", default_name: str = "sweep") -> Space
     if isinstance(seeds, int) and not isinstance(seeds, bool):
         seeds = [seeds]
     if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)):
-        bad("seeds", f"{seeds!r} is invalid: must be a non-empty list of ints >= 0")
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= SEED_LIMIT for s in seeds)):
+        bad("seeds", f"{seeds!r} is invalid: must be a non-empty list of ints in 0..{SEED_LIMIT}")
     if len(set(seeds)) != len(seeds):
         bad("seeds", f"{seeds!r} repeats a seed")
 
@@ -287,8 +291,8 @@ def from_dict(data, path: str = "<space>", default_name: str = "sweep") -> Space
     if test_set == "paper_validation":
         bad("test.set", "paper_validation is the validation set the sweep selects on; test on another set")
     test_count = test.get("count", 1000)
-    if not isinstance(test_count, int) or isinstance(test_count, bool) or test_count < 1:
-        bad("test.count", f"{test_count!r} is invalid: must be an int >= 1")
+    if not isinstance(test_count, int) or isinstance(test_count, bool) or not 1 <= test_count <= MAX_SCENARIOS:
+        bad("test.count", f"{test_count!r} is invalid: must be an int in 1..{MAX_SCENARIOS:,}")
     description = data.get("description", "")
     if not isinstance(description, str):
         bad("description", "must be a string")

@@ -44,6 +44,16 @@ def _check_png(path: str):
     d = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         raise LogError(f"--png {path}: is a directory; give a file name")
+    if os.path.lexists(path) and not os.path.isfile(path):
+        raise LogError(f"--png {path}: exists and is not a regular file; give a file name")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    formats = sorted(FigureCanvasAgg(Figure()).get_supported_filetypes())
+    ext = os.path.splitext(path)[1].lstrip(".").lower()
+    if ext not in formats:
+        raise LogError(f"--png {path}: the extension {ext or '(none)'!r} is not an image format matplotlib "
+                       f"writes; use one of {', '.join(formats)}")
     if not os.path.isdir(d):
         raise LogError(f"--png {path}: folder {d} does not exist")
     try:
@@ -54,9 +64,43 @@ def _check_png(path: str):
         raise LogError(f"--png {path}: cannot write in {d} ({e.strerror or e})") from None
 
 
+def check_listen(host: str, port: int):
+    """Refuse a host or port the server could not listen on, before the server starts (viser
+    would wait for its thread forever): the port range, the name, and a test bind."""
+    import errno
+    import socket
+
+    if not 0 <= port <= 65535:
+        raise LogError(f"--port {port} is invalid: must be in 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise LogError(f"--host {host!r}: cannot be resolved ({e})") from None
+    err = None
+    for family, kind, proto, _name, addr in infos:
+        with socket.socket(family, kind, proto) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(addr)
+                return
+            except OSError as e:
+                err = e
+    if err.errno == errno.EADDRINUSE:
+        raise LogError(f"port {port} on {host} is in use; choose another --port, or --port 0 for any free one")
+    raise LogError(f"cannot listen on {host}:{port} ({err.strerror or err})")
+
+
+def check_time(t):
+    import math
+
+    if t is not None and not math.isfinite(t):
+        raise LogError(f"--time {t}: must be a finite time in seconds")
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
+        check_time(args.time)
         if args.png:
             _check_png(args.png)
         from .dense import is_dense_log, main_dense
@@ -82,8 +126,7 @@ def main(argv=None) -> int:
                 plot_scenario(log.scenarios[idx], args.png)
                 print(f"wrote {args.png}")
             return 0
-        if not 0 <= args.port <= 65535:
-            raise LogError(f"--port {args.port} is invalid: must be in 0..65535")
+        check_listen(args.host, args.port)
         from .app import serve
 
         try:

@@ -193,7 +193,8 @@ class DenseViewer:
         g = self.server.gui
         self.g_time = g.add_slider("time (s)", min=float(log.t[0]), max=float(log.t[-1]),
                                    step=float(np.min(np.diff(log.t))) if len(log.t) > 1 else 1.0,
-                                   initial_value=float(log.t[-1] if time_s is None else time_s))
+                                   initial_value=float(log.t[-1] if time_s is None
+                                                       else min(max(time_s, log.t[0]), log.t[-1])))
         self.g_info = g.add_markdown("")
         self.g_time.on_update(lambda _e: self.draw(self.g_time.value))
         self.draw(self.g_time.value)
@@ -242,8 +243,9 @@ def main_dense(args) -> int:
             plot_dense(log, args.png)
             print(f"wrote {args.png}")
         return 0
-    if not 0 <= args.port <= 65535:
-        raise LogError(f"--port {args.port} is invalid: must be in 0..65535")
+    from .__main__ import check_listen
+
+    check_listen(args.host, args.port)
     try:
         viewer = DenseViewer(log, host=args.host, port=args.port, time_s=args.time)
     except OSError as e:

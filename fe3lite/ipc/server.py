@@ -78,7 +78,7 @@ class Server:
                 rt = runtime.init(self.arch)
                 self.device = rt.device
                 self._listen()
-            except (P.IPCError, OSError) as e:
+            except (P.IPCError, OSError, runtime.BackendUnavailable) as e:
                 self._log(f"cannot start: {e}")
                 return EXIT_STARTUP
             served, status = 0, EXIT_OK
