@@ -253,3 +253,18 @@ def test_sweep_report_names_a_malformed_results_file(tmp_path):
     bad.write_text("trial,status\np000-s0,done\n")
     with pytest.raises(ValueError, match=r"results.csv: line 2 lacks \['point', 'seed', 'epochs'\]"):
         sweep_report.read_csv(space, bad)
+
+
+def test_evaluate_names_the_checkpoint_and_the_field_of_a_bad_run_config(tmp_path):
+    import torch
+
+    from rl.policy import read_checkpoint
+
+    ck = read_checkpoint(ROOT / "models" / "default.pt")
+    for field, value, msg in (("val_scenarios", -5, "TrainConfig.val_scenarios=-5 is invalid"),
+                              ("shield", "yes", "TrainConfig.shield='yes' is invalid: must be true or false")):
+        bad = tmp_path / f"{field}.pt"
+        torch.save({**ck, "run_config": {**ck["run_config"], field: value}}, bad)
+        r = _fe3lite("evaluate", str(bad), "--count", "2", "--out", str(tmp_path / "e.json"))
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert f"fe3lite evaluate: error: {bad}: run_config: {msg}" in r.stderr, r.stderr[-800:]
