@@ -84,7 +84,7 @@ def _env():
 
 @pytest.mark.parametrize("field, value, message", [
     ("lr", -1e-3, "TrainConfig.lr=-0.001 is invalid: must be a finite number > 0"),
-    ("train_scenarios", 0, "TrainConfig.train_scenarios=0 is invalid: must be an int >= 1"),
+    ("train_scenarios", 0, "TrainConfig.train_scenarios=0 is invalid: must be an int in 1..10,000,000"),
     ("device", "gpu", "TrainConfig.device='gpu' is invalid"),
     ("learner", "fast", "TrainConfig.learner='fast' is invalid"),
     ("eps_end", 1.5, "TrainConfig.eps_end=1.5 is invalid"),
