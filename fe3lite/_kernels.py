@@ -596,7 +596,7 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
     detect, test resolution / NMAC / truncation, compute the reward and the observation."""
     for i in range(state.shape[0]):
         if flags[i, F.phase] == Phase.CONNECTED:
-            k = ti.cast(action[i], ti.i32)
+            k = action_index(prm, action[i])
             cmd, d0, t_togo0 = begin_step(prm, state, i, k)
             energy, nmac, min_r2 = advance(prm, state, flags, i, False, cmd, True)
             agent_time = count_step(prm, state, flags, i, k, min_r2)
@@ -606,6 +606,14 @@ def step_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d,
             if nmac == 0:
                 clear = _clear_on_direct_leg(prm, state, flags, i, vi, vg, t_direct)
             end_step(prm, state, flags, i, energy, nmac, clear, d0, t_togo0, t_direct, agent_time)
+
+
+@ti.func
+def action_index(prm: ti.template(), a):
+    """Action a (i64) as an index into the offset table, clamped into 0..n_actions-1: a step
+    launched without the action check (``check=False``) never reads outside the table."""
+    hi = ti.cast(prm[P.n_actions], ti.i64) - 1
+    return ti.cast(ti.min(ti.max(a, ti.cast(0, ti.i64)), hi), ti.i32)
 
 
 @ti.func

@@ -14,7 +14,7 @@ Do not add ``from __future__ import annotations`` here: it breaks Taichi's kerne
 
 import taichi as ti
 
-from ._kernels import (INF, _direct_command, _move, _own, begin_step, count_step, cpa_detect,
+from ._kernels import (INF, _direct_command, _move, _own, action_index, begin_step, count_step, cpa_detect,
                        direct_leg, end_step, init_own, own_substep, store_own, wind_heading, write_obs)
 from .layout import (INTRUDER_SCENARIO, NEIGHBOUR_BOUND_OF, OBS, OBS_DIM, OBS_NEIGHBOUR, OBS_OWN, SCENARIO, F, I, Phase,
                      S)
@@ -367,7 +367,7 @@ def step_multi_kernel(prm: f32_1d, state: f32_2d, flags: i32_2d, obs: f32_2d, in
     sight is clear of all, the observation of the primary and the observed neighbours."""
     for i in range(state.shape[0]):
         if flags[i, F.phase] == Phase.CONNECTED:
-            k = ti.cast(action[i], ti.i32)
+            k = action_index(prm, action[i])
             cmd, d0, t_togo0 = begin_step(prm, state, i, k)
             energy, nmac, min_r2, _min_r2_v = advance_multi(prm, state, flags, intr, i, False, cmd, True)
             agent_time = count_step(prm, state, flags, i, k, min_r2)

@@ -181,8 +181,14 @@ class SimConfig:
         _finite_positive(self, "decision_dt_s", "substep_dt_s", "max_heading_rate_deg_s", "nmac_radius_m",
                          "nmac_height_m", "broadcast_range_m", "lookahead_s", "agent_time_limit_s",
                          "sim_time_limit_s")
+        _check(1e-3 <= self.decision_dt_s <= 3600.0, "SimConfig.decision_dt_s", self.decision_dt_s,
+               "in [0.001, 3600] s")
         _check(self.substep_dt_s <= self.decision_dt_s, "SimConfig.substep_dt_s", self.substep_dt_s,
                f"<= decision_dt_s ({self.decision_dt_s})")
+        for name in ("agent_time_limit_s", "sim_time_limit_s"):     # decision steps must count in int32
+            v = getattr(self, name)
+            _check(v / self.decision_dt_s <= 1e8, f"SimConfig.{name}", v,
+                   f"at most 1e8 decision steps of decision_dt_s ({self.decision_dt_s} s)")
         n = self.decision_dt_s / self.substep_dt_s
         _check(abs(n - round(n)) < 1e-6 and round(n) <= 1000, "SimConfig.substep_dt_s", self.substep_dt_s,
                f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")

@@ -452,7 +452,9 @@ class DenseSim:
             "severity_max": g["severity_max_u"] / 1e6 if g["los_closed"] else None,
             "los_untracked": g["los_untracked"],
             "spawned": g["spawned"], "despawned": done, "flights_completed": done,
-            "extra_path_m": path_m - route_m, "extra_path_pct": 100.0 * (path_m / route_m - 1) if done else None,
-            "extra_energy_j": e_used - e_route, "extra_energy_pct": 100.0 * (e_used / e_route - 1) if done else None,
+            "extra_path_m": path_m - route_m,
+            "extra_path_pct": 100.0 * (path_m / route_m - 1) if done and route_m > 0 else None,
+            "extra_energy_j": e_used - e_route,
+            "extra_energy_pct": 100.0 * (e_used / e_route - 1) if done and e_route > 0 else None,
             "resolving_aircraft_steps": g["resolving_steps"],
         }

@@ -387,7 +387,23 @@ class ScenarioSet:
         return torch.tensor(self.table, dtype=torch.float32, device=device)
 
     def select(self, rows) -> "ScenarioSet":
+        """The scenarios at ``rows`` (a non-empty sequence or array of ints in 0..len-1, or a
+        bool mask of len entries with at least one True), in that order."""
+        n = len(self)
+        raw = rows
+        if isinstance(rows, slice):
+            rows = np.arange(n)[rows]
         rows = np.asarray(rows)
+        if rows.dtype == bool:
+            if rows.shape != (n,):
+                raise ScenarioError(f"rows: a bool mask must have {n} entries, got shape {rows.shape}")
+            rows = np.flatnonzero(rows)
+        if rows.ndim != 1 or rows.size == 0 or not np.issubdtype(rows.dtype, np.integer):
+            raise ScenarioError(f"rows={raw!r} is invalid: must be a non-empty list of int indices in 0..{n - 1} "
+                                "(or a bool mask of the set's length)")
+        if rows.min() < -n or rows.max() >= n:
+            raise ScenarioError(f"rows: index {int(rows.max() if rows.max() >= n else rows.min())} is out of range "
+                                f"for a set of {n} scenarios")
         s = ScenarioSet(self.table[rows], {k: v[rows] for k, v in self.labels.items()}, self.generator,
                         self.params, self.seed, self.first_index)
         return s

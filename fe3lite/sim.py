@@ -180,7 +180,8 @@ class Simulator:
 
         action: int64 tensor (B,), values in 0..n_actions-1 (offset = index - 45 deg by default).
         check: verify the index range first (one host round-trip; training loops whose actions
-        come from an argmax over n_actions may pass False).
+        come from an argmax over n_actions may pass False). Unchecked, an index outside the range
+        is clamped into it (the kernel never reads outside its offset table).
         """
         self._check_action(action, check)
         runtime.launch(K.step_kernel, self.params, self.state, self.flags, self.obs, action, device=self.device)
@@ -206,8 +207,8 @@ class Simulator:
     def _flyout_steps(self, max_steps):
         if max_steps is None:
             max_steps = self._full_flyout
-        if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
-            raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int >= 1")
+        if not isinstance(max_steps, int) or isinstance(max_steps, bool) or not 1 <= max_steps <= 2 ** 31 - 1:
+            raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int in 1..2147483647")
         return max_steps
 
     # ------------------------------------------------------------------ helpers ---
@@ -220,14 +221,43 @@ class Simulator:
         return {k: v.cpu().clone() for k, v in self.buffers().items()}
 
     def load_snapshot(self, snap: dict):
-        for k, v in self.buffers().items():
+        """Restore the buffers from ``snapshot()``'s dict. Every buffer is checked (name, dtype,
+        shape, finite values) before any is written, so a snapshot that does not fit leaves the
+        simulator as it was."""
+        if not isinstance(snap, dict):
+            raise TypeError(f"snapshot: expected the dict of snapshot(), got {type(snap).__name__}")
+        mine = self.buffers()
+        if set(snap) != set(mine):
+            raise ValueError(f"snapshot: has buffers {sorted(snap)}, this simulator {sorted(mine)}")
+        for k, v in mine.items():
+            s = snap[k]
+            if not isinstance(s, torch.Tensor) or s.dtype != v.dtype or s.shape != v.shape:
+                got = f"{s.dtype} {tuple(s.shape)}" if isinstance(s, torch.Tensor) else type(s).__name__
+                raise ValueError(f"snapshot[{k!r}]: expected a {v.dtype} tensor of shape {tuple(v.shape)}, got {got}")
+            if s.is_floating_point() and bool(torch.isnan(s).any()):     # inf is a value (t_in_s: none)
+                raise ValueError(f"snapshot[{k!r}]: holds NaN")
+        for k, v in mine.items():
             v.copy_(snap[k])
 
     def copy_rows(self, src: "Simulator", rows: torch.Tensor, repeats: int = 1):
         """Fill this simulator's rows with rows ``rows`` of ``src`` (each repeated ``repeats``
-        times, consecutively): len(rows) * repeats must be this batch size."""
-        for k, v in self.buffers().items():
-            v.copy_(src.buffers()[k][rows].repeat_interleave(repeats, 0))
+        times, consecutively): len(rows) * repeats must be this batch size. ``src`` must have the
+        same buffers (layout and observation); this is checked before anything is copied."""
+        mine, theirs = self.buffers(), src.buffers()
+
+        def layout(bufs):
+            return {k: (tuple(v.shape[1:]), str(v.dtype)) for k, v in bufs.items()}
+
+        if layout(mine) != layout(theirs):
+            raise ValueError(f"copy_rows: src has buffers {layout(theirs)}, this simulator {layout(mine)} "
+                             "(another observation or number of intruders)")
+        if not isinstance(repeats, int) or isinstance(repeats, bool) or repeats < 1:
+            raise ValueError(f"repeats={repeats!r} is invalid: must be an int >= 1")
+        n = len(rows) * repeats
+        if n != self.batch_size:
+            raise ValueError(f"copy_rows: len(rows) x repeats = {n}, this simulator's batch size is {self.batch_size}")
+        for k, v in mine.items():
+            v.copy_(theirs[k][rows].repeat_interleave(repeats, 0))
 
 
 class MultiSimulator(Simulator):

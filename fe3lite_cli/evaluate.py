@@ -62,7 +62,6 @@ def _evaluate(args) -> int:
     from fe3lite.atomic import json_safe, write_json
     from fe3lite.config import ConfigError, SimConfig, from_dict
     from fe3lite.scenarios import ScenarioSet
-    from rl.config import TrainConfig
     from rl.policy import CheckpointError, GreedyPolicy, ShieldedPolicy, check_fits, load_qnet, read_checkpoint
     from rl.pools import family_params
 
@@ -74,13 +73,8 @@ def _evaluate(args) -> int:
             raise ConfigError(f"{flag}={v} is invalid: must be >= {low}")
     ck = read_checkpoint(args.checkpoint)
     run_cfg = ck.get("run_config", {})
-    if not isinstance(run_cfg, dict):
+    if not isinstance(run_cfg, dict):      # read_checkpoint checked its fields
         raise CheckpointError(f"{args.checkpoint}: field 'run_config' must be a dict, got {type(run_cfg).__name__}")
-    if run_cfg:                         # every field checked, named as in the run that wrote it
-        try:
-            TrainConfig.from_dict(run_cfg)
-        except ConfigError as e:
-            raise CheckpointError(f"{args.checkpoint}: run_config: {e}") from None
     sim_cfg = from_dict(SimConfig, run_cfg["sim"]) if "sim" in run_cfg else SimConfig()
     if ck["net"]["n_actions"] != sim_cfg.n_actions:
         raise CheckpointError(f"{args.checkpoint}: the network has {ck['net']['n_actions']} actions, its simulator "

@@ -162,6 +162,13 @@ class Fe3liteEnv(EnvBase):
 
     def _step(self, tensordict):
         action = tensordict["action"]
+        b = self.batch_size[0]
+        if action.dtype.is_floating_point or action.dtype.is_complex or action.dtype == torch.bool:
+            raise TypeError(f"action: expected integer action indices (int64) in 0..{self.sim.n_actions - 1}, "
+                            f"got {action.dtype}")
+        if action.numel() != b:
+            raise ValueError(f"action: expected one action index per scenario, shape ({b},), got shape "
+                             f"{tuple(action.shape)} (a one-hot action spec is not used here)")
         if action.dtype != torch.int64 or not action.is_contiguous():
             action = action.to(torch.int64).contiguous()
         valid = self.sim.connected.clone()

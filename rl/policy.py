@@ -204,6 +204,18 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     if not isinstance(ck["qnet"], dict) or not all(isinstance(v, torch.Tensor) for v in ck["qnet"].values()):
         raise CheckpointError(f"{path}: field 'qnet' must be a state dict (parameter name -> tensor), "
                               f"got {type(ck['qnet']).__name__}")
+    run_cfg = ck.get("run_config")
+    if run_cfg is not None and not isinstance(run_cfg, dict):
+        raise CheckpointError(f"{path}: field 'run_config' must be a dict, got {type(run_cfg).__name__}")
+    if run_cfg:                         # every field checked, named as in the run that wrote it
+        from fe3lite.config import ConfigError
+
+        from .config import TrainConfig
+
+        try:
+            TrainConfig.from_dict(run_cfg)
+        except ConfigError as e:
+            raise CheckpointError(f"{path}: run_config: {e}") from None
     return ck
 
 
@@ -229,10 +241,13 @@ def check_net_spec(net, path="checkpoint"):
                               f"0..{MAX_INTRUDERS - 1})")
     if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_ACTIONS:
         raise CheckpointError(f"{path}: net n_actions={n!r} is invalid: must be an int in 1..{MAX_ACTIONS}")
-    if (not isinstance(hidden, (list, tuple)) or not hidden
-            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)):
-        raise CheckpointError(f"{path}: net hidden={hidden!r} is invalid: must be a non-empty list of positive ints")
-    if net["activation"] not in ACTIVATIONS:
+    from .config import MAX_LAYERS, MAX_WIDTH
+
+    if (not isinstance(hidden, (list, tuple)) or not 1 <= len(hidden) <= MAX_LAYERS
+            or not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= MAX_WIDTH for h in hidden)):
+        raise CheckpointError(f"{path}: net hidden={hidden!r} is invalid: must be a list of 1..{MAX_LAYERS} layer "
+                              f"widths, each an int in 1..{MAX_WIDTH:,}")
+    if not isinstance(net["activation"], str) or net["activation"] not in ACTIVATIONS:
         raise CheckpointError(f"{path}: net activation={net['activation']!r} is invalid: must be one of "
                               f"{sorted(ACTIVATIONS)}")
     if not isinstance(net.get("dueling", False), bool):

@@ -399,6 +399,16 @@ def _intruder_columns(path, sid, info, segs, isegs):
 
 
 def _track_from_segments(path, sid, info, segs, evs, outcome, isegs=None) -> ScenarioTrack:
+    """One scenario's track from its segments; a field of the wrong type or length is a LogError
+    naming the file, the scenario and the field."""
+    try:
+        return _track(path, sid, info, segs, evs, outcome, isegs)
+    except (TypeError, ValueError) as e:
+        raise LogError(f"{path}: scenario {sid}: a track segment or event has a field of the wrong type "
+                       f"({type(e).__name__}: {e})") from None
+
+
+def _track(path, sid, info, segs, evs, outcome, isegs) -> ScenarioTrack:
     segs = sorted(segs, key=lambda m: m.get("segment", 0))
     intruders = primary = None
     if isegs or info.get("n_intruders", 1) != 1:     # a K > 1 scenario, even if its intruder segments are lost
@@ -410,11 +420,11 @@ def _track_from_segments(path, sid, info, segs, evs, outcome, isegs=None) -> Sce
     action = np.array([int(a) for m in segs for a in m.get("action", ())], dtype=np.int64)
     interp = np.array([bool(b) for m in segs for b in m.get("interpolated", ())], dtype=bool)
     if any(len(v) != n for v in (*cols.values(), phase, action, interp)):
-        raise LogError(f"scenario {sid}: track segments have columns of different lengths")
+        raise LogError(f"{path}: scenario {sid}: track segments have columns of different lengths")
     order = np.argsort(cols["time_s"], kind="stable")
     cols = {k: v[order] for k, v in cols.items()}
     if intruders is not None:
         intruders = {k: v[order] for k, v in intruders.items()}
         primary = primary[order]
     return ScenarioTrack(sid, info, cols, phase[order], action[order], interp[order],
-                         sorted(evs, key=lambda e: e.get("time_s", 0.0)), outcome, intruders, primary)
+                         sorted(evs, key=lambda e: float(e.get("time_s", 0.0))), outcome, intruders, primary)

@@ -437,8 +437,8 @@ class RemoteSim:
     def flyout(self, mask=None, max_steps: int | None = None):
         """As ``Simulator.flyout``."""
         if max_steps is not None and (not isinstance(max_steps, int) or isinstance(max_steps, bool)
-                                      or not 1 <= max_steps <= 0xFFFFFFFF):
-            raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int >= 1")
+                                      or not 1 <= max_steps <= 2 ** 31 - 1):
+            raise ValueError(f"max_steps={max_steps!r} is invalid: must be an int in 1..2147483647")
         self._set_mask(mask)
         self._session.request(T.FLYOUT, max_steps or 0)
 
