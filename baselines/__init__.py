@@ -52,6 +52,9 @@ def _parse_value(field, text):
 
 def parse_spec(spec: str):
     """'name[:field=value,...]' -> (name, {field: value}); raises naming what is allowed."""
+    if not isinstance(spec, str):
+        raise TypeError(f"resolver spec: expected a string such as 'mvp' or 'mvp:margin=1.1', got "
+                        f"{type(spec).__name__}; available: {', '.join(RESOLVERS)}")
     name, _, rest = spec.partition(":")
     if name not in RESOLVERS:
         raise ValueError(f"resolver {name!r} is unknown; available: {', '.join(RESOLVERS)}")

@@ -149,3 +149,15 @@ def test_checkpoint_metadata_that_would_not_fit_in_memory_or_is_not_a_name(tmp_p
     torch.save({**ck, "run_config": {**ck["run_config"], "shield_horizon_s": "abc"}}, p)
     with pytest.raises(CheckpointError, match=f"{p}: run_config: TrainConfig.shield_horizon_s='abc' is invalid"):
         read_checkpoint(p)
+
+
+def test_resolver_specs_and_ipc_timeouts_of_the_wrong_kind():
+    import baselines
+    from fe3lite.ipc import RemoteSim
+
+    for spec in (None, 3):
+        with pytest.raises(TypeError, match="resolver spec: expected a string such as 'mvp'"):
+            baselines.make(spec)
+    for v in (float("inf"), float("nan"), 0):
+        with pytest.raises(ValueError, match="timeout_s=.* is invalid: must be a finite number of seconds"):
+            RemoteSim(2, timeout_s=v)

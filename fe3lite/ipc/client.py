@@ -235,8 +235,8 @@ class RemoteSim:
                              "observation only (obs_ownship=False); use the in-process simulator")
         for name, v in (("timeout_s", timeout_s), ("reply_timeout_s", reply_timeout_s),
                         ("start_timeout_s", start_timeout_s)):
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
-                raise ValueError(f"{name}={v!r} is invalid: must be a number > 0 (seconds)")
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v < 1e7:
+                raise ValueError(f"{name}={v!r} is invalid: must be a finite number of seconds in (0, 1e7)")
         if not isinstance(spin_s, (int, float)) or isinstance(spin_s, bool) or not 0 <= spin_s <= 1:
             raise ValueError(f"spin_s={spin_s!r} is invalid: must be a number in [0, 1] (seconds)")
         self.device = torch.device(device) if device is not None else _default_device()
