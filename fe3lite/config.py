@@ -67,7 +67,8 @@ class PowerConfig:
                "PowerConfig.n_rotors", self.n_rotors, "an int in 1..16")
         _check(self.drag_mode in ("front_top", "projected"), "PowerConfig.drag_mode", self.drag_mode,
                "'front_top' or 'projected'")
-        _check(isinstance(self.electrical_efficiency, (int, float)) and 0 < self.electrical_efficiency <= 1,
+        _check(isinstance(self.electrical_efficiency, (int, float)) and not isinstance(self.electrical_efficiency, bool)
+               and 0 < self.electrical_efficiency <= 1,
                "PowerConfig.electrical_efficiency", self.electrical_efficiency, "in (0, 1]")
         for n in ("include_profile", "include_turn_load"):
             _check(isinstance(getattr(self, n), bool), f"PowerConfig.{n}", getattr(self, n), "True or False")
@@ -192,7 +193,8 @@ class SimConfig:
         n = self.decision_dt_s / self.substep_dt_s
         _check(abs(n - round(n)) < 1e-6 and round(n) <= 1000, "SimConfig.substep_dt_s", self.substep_dt_s,
                f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")
-        _check(isinstance(self.resolution_margin, (int, float)) and 0 <= self.resolution_margin <= 10,
+        _check(isinstance(self.resolution_margin, (int, float)) and not isinstance(self.resolution_margin, bool)
+               and 0 <= self.resolution_margin <= 10,
                "SimConfig.resolution_margin", self.resolution_margin, "in [0, 10]")
         v = self.max_offset_deg
         _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "SimConfig.max_offset_deg", v, "a positive int")

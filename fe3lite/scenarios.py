@@ -114,7 +114,8 @@ class PaperParams(_Params):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 100.0 <= v <= 50000.0):
                 raise ScenarioError(f"params.{k}={v!r} is invalid: must be in [100, 50000] m")
-        if not (isinstance(self.cruise_alt_m, (int, float)) and 0.0 <= self.cruise_alt_m <= 5000.0):
+        if not (isinstance(self.cruise_alt_m, (int, float)) and not isinstance(self.cruise_alt_m, bool)
+                and 0.0 <= self.cruise_alt_m <= 5000.0):
             raise ScenarioError(f"params.cruise_alt_m={self.cruise_alt_m!r} is invalid: must be in [0, 5000] m")
         if self.wind_speed_m_s[1] >= 0.9 * min(self.own_speed_m_s[0], self.intruder_speed_m_s[0]):
             raise ScenarioError(f"params.wind_speed_m_s={list(self.wind_speed_m_s)} is invalid: the wind must stay "
@@ -431,6 +432,8 @@ class ScenarioSet:
     @classmethod
     def load(cls, path) -> "ScenarioSet":
         path = os.fspath(path)
+        if os.path.exists(path) and not os.path.isdir(path) and not os.path.isfile(path):
+            raise ScenarioError(f"{path}: not a regular file (a device, FIFO or socket), not a scenario file")
         try:
             with open(path, "rb") as f:
                 raw = f.read()

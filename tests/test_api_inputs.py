@@ -161,3 +161,20 @@ def test_resolver_specs_and_ipc_timeouts_of_the_wrong_kind():
     for v in (float("inf"), float("nan"), 0):
         with pytest.raises(ValueError, match="timeout_s=.* is invalid: must be a finite number of seconds"):
             RemoteSim(2, timeout_s=v)
+
+
+def test_booleans_are_not_numbers_and_a_fifo_is_not_a_scenario_file(tmp_path):
+    import os
+
+    from fe3lite.scenarios import PaperParams, ScenarioSet
+
+    for make, field in ((lambda: fe3lite.SimConfig(resolution_margin=True), "SimConfig.resolution_margin"),
+                        (lambda: fe3lite.PowerConfig(electrical_efficiency=True), "PowerConfig.electrical_efficiency")):
+        with pytest.raises(ConfigError, match=f"{field}=True is invalid"):
+            make()
+    with pytest.raises(ScenarioError, match="params.cruise_alt_m=True is invalid"):
+        PaperParams(cruise_alt_m=True)
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)
+    with pytest.raises(ScenarioError, match="pipe.json: not a regular file"):
+        ScenarioSet.load(fifo)                                  # refused at once, not a blocking read
