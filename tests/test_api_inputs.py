@@ -3,12 +3,9 @@ unchecked action indices, snapshots and row copies that do not fit, TorchRL acti
 wrong kind, scenario selections, malformed log segments and checkpoint metadata. Each ends in
 one error naming the argument, or (unchecked actions) stays inside the simulator's tables."""
 
-import json
-
 import numpy as np
 import pytest
 import torch
-from mcap.reader import make_reader
 
 import fe3lite
 from fe3lite.config import ConfigError
@@ -98,39 +95,15 @@ def test_dense_metrics_with_no_route_length_are_none_not_a_crash():
     assert m["extra_path_pct"] is None or np.isfinite(m["extra_path_pct"])
 
 
-def _rewrite_track(src, dst, change):
-    from mcap.writer import Writer
-
-    with open(src, "rb") as f:
-        r = make_reader(f)
-        summary = r.get_summary()
-        msgs = list(r.iter_messages(log_time_order=False))
-        metas = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
-    with open(dst, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
-        cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for k, c in summary.channels.items()}
-        for name, md in metas:
-            w.add_metadata(name, md)
-        for _, c, m in msgs:
-            data = m.data
-            if c.topic.endswith("/track"):
-                data = json.dumps(change(json.loads(data))).encode()
-            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
-        w.finish()
-    return dst
-
-
 @pytest.mark.parametrize("field, value", [("time_s", 5), ("time_s", "ab"), ("action", ["x"]), ("action", [None])])
 def test_a_track_segment_field_of_the_wrong_type_is_a_log_error_naming_the_file(tmp_path_factory, tmp_path, field,
                                                                                  value):
-    from tracklog_helpers import short_log
+    from tracklog_helpers import rewrite_log, short_log
 
     from viewer.log import LogError, read_log
 
-    bad = _rewrite_track(short_log(tmp_path_factory)[0], tmp_path / "bad.mcap", lambda d: {**d, field: value})
+    bad = rewrite_log(short_log(tmp_path_factory)[0], tmp_path / "bad.mcap",
+                      message=lambda topic, d: {**d, field: value} if topic.endswith("/track") else d)
     with pytest.raises(LogError, match=f"{bad}: scenario \\d+: "):
         read_log(bad)
 

@@ -15,7 +15,7 @@ import fe3lite
 from fe3lite import foxglove_schemas as fs
 from fe3lite import tracklog
 from fe3lite.layout import I, scenario_layout
-from tracklog_helpers import MULTI_K, PARAMS, SEED, mixed_policy, multi_log
+from tracklog_helpers import MULTI_K, PARAMS, SEED, mixed_policy, multi_log, rewrite_log
 from viewer import scene as sc
 from viewer.log import LogError, read_log
 
@@ -185,38 +185,12 @@ def test_a_format_2_pairwise_log_still_reads_and_a_pairwise_run_writes_the_same_
         assert all(np.array_equal(tr.columns[c], new.scenarios[k].columns[c], equal_nan=True) for c in tr.columns)
 
 
-def _rewrite(src, dst, *, meta=None, message=None):
-    """Copy an MCAP log, changing the fe3lite.run metadata and/or messages (topic, dict) -> dict."""
-    from mcap.writer import Writer
-
-    with open(src, "rb") as f:
-        r = make_reader(f)
-        summary = r.get_summary()
-        msgs = list(r.iter_messages(log_time_order=False))
-        metas = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
-    with open(dst, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
-        cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for k, c in summary.channels.items()}
-        for name, md in metas:
-            w.add_metadata(name, {**md, **(meta or {})} if name == "fe3lite.run" else md)
-        for _, c, m in msgs:
-            data = m.data
-            if message is not None:
-                data = json.dumps(message(c.topic, json.loads(data))).encode()
-            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
-        w.finish()
-    return dst
-
-
 def test_unknown_versions_and_broken_intruder_segments_get_one_line_errors(mrun, tmp_path, capsys):
     from viewer.__main__ import main
 
     path = mrun[0]
-    newer = _rewrite(path, tmp_path / "v4.mcap", meta={"format_version": "4"})
-    garbage = _rewrite(path, tmp_path / "vx.mcap", meta={"format_version": "three"})
+    newer = rewrite_log(path, tmp_path / "v4.mcap", meta={"format_version": "4"})
+    garbage = rewrite_log(path, tmp_path / "vx.mcap", meta={"format_version": "three"})
 
     def drop_one(topic, d):
         if topic == "/scenarios/0002/intruders":
@@ -235,9 +209,9 @@ def test_unknown_versions_and_broken_intruder_segments_get_one_line_errors(mrun,
 
     cases = [(newer, "format version 4 is not supported: this viewer reads versions 1..3"),
              (garbage, "format_version='three' is invalid"),
-             (_rewrite(path, tmp_path / "k.mcap", message=drop_one), "scenario 2: intruder segment 0 does not hold 3"),
-             (_rewrite(path, tmp_path / "p.mcap", message=bad_primary), "primary intruder index is outside 0..2"),
-             (_rewrite(path, tmp_path / "c.mcap", message=short_column), "field 'x' is missing or not")]
+             (rewrite_log(path, tmp_path / "k.mcap", message=drop_one), "scenario 2: intruder segment 0 does not hold 3"),
+             (rewrite_log(path, tmp_path / "p.mcap", message=bad_primary), "primary intruder index is outside 0..2"),
+             (rewrite_log(path, tmp_path / "c.mcap", message=short_column), "field 'x' is missing or not")]
     for p, phrase in cases:
         with pytest.raises(LogError, match="^" + str(p)):
             read_log(p)
@@ -251,28 +225,15 @@ def test_a_log_cut_between_a_track_and_its_intruder_segment_still_reads(mrun, tm
     samples it has both for, and every column stays the same length."""
     path = mrun[0]
     with open(path, "rb") as f:
-        r = make_reader(f)
-        summary = r.get_summary()
-        msgs = list(r.iter_messages(log_time_order=False))
-    from mcap.writer import Writer
-
+        msgs = list(make_reader(f).iter_messages(log_time_order=False))
     last = max(json.loads(m.data)["segment"] for _, c, m in msgs if c.topic == "/scenarios/0000/intruders")
     assert last >= 1                   # a segment per simulator call (tracklog_helpers.multi_log)
 
     def without(name, drop):
-        dst = tmp_path / name
-        with open(dst, "wb") as f:
-            w = Writer(f)
-            w.start()
-            sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
-            cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                    for k, c in summary.channels.items()}
-            for _, c, m in msgs:
-                if c.topic == "/scenarios/0000/intruders" and drop(json.loads(m.data)["segment"]):
-                    continue
-                w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
-            w.finish()
-        return read_log(dst).scenarios[0]
+        def keep(topic, d):
+            return None if topic == "/scenarios/0000/intruders" and drop(d["segment"]) else d
+
+        return read_log(rewrite_log(path, tmp_path / name, message=keep)).scenarios[0]
 
     full, cut = read_log(path).scenarios[0], without("cut.mcap", lambda seg: seg == last)
     assert 0 < len(cut) < len(full) and cut.intruders["x"].shape == (len(cut), MULTI_K) == cut.intruder_xyz.shape[:2]

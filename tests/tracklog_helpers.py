@@ -5,6 +5,7 @@ about 250 s), batch size 3 so that the run has two batches (one padded); even ro
 route (NMAC), odd rows turn 30 deg (resolved).
 """
 
+import json
 import os
 
 import torch
@@ -73,3 +74,34 @@ def multi_log(tmp_path_factory):
             rollout.run(sim, scen, mixed_policy, flyout=True, on_event=hook)
         _cache["multi"] = (path, log.recorder, truth, scen)
     return _cache["multi"]
+
+
+def rewrite_log(src, dst, *, meta=None, message=None):
+    """Copy an MCAP log, changing the fe3lite.run metadata and/or messages ((topic, dict) -> dict,
+    or None to leave the message out)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        msgs = list(r.iter_messages(log_time_order=False))
+        metas = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sids = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+        cids = {k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                for k, c in summary.channels.items()}
+        for name, md in metas:
+            w.add_metadata(name, {**md, **(meta or {})} if name == "fe3lite.run" else md)
+        for _, c, m in msgs:
+            data = m.data
+            if message is not None:
+                changed = message(c.topic, json.loads(data))
+                if changed is None:
+                    continue
+                data = json.dumps(changed).encode()
+            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
+        w.finish()
+    return dst
