@@ -11,7 +11,6 @@ and aircraft-steps per second. ``--out`` also writes it (atomically).
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -56,8 +55,7 @@ def main(argv=None):
             cli.output_file(args.out, "--out")
         if args.log:
             cli.output_file(args.log, "--log")
-            if args.out and os.path.abspath(args.out) == os.path.abspath(args.log):
-                raise cli.OutputError(f"--log {args.log}: is the --out file; give them different names")
+            cli.distinct_outputs(args.log, args.out)
     except cli.OutputError as e:
         raise SystemExit(f"dense_traffic: {e}") from None
     policy = None

@@ -52,6 +52,12 @@ def output_file(path, flag: str = "--out") -> Path:
     return p
 
 
+def distinct_outputs(log, out, hint: str = "give them different names"):
+    """Refuse a ``--log`` path that is the ``--out`` file (one would overwrite the other)."""
+    if log is not None and out is not None and Path(log).resolve() == Path(out).resolve():
+        raise OutputError(f"--log {log}: is the --out file; {hint}")
+
+
 def int_list(ap, text: str, flag: str, lo: int = 1) -> list:
     """A comma-separated list of ints >= lo (``--sizes 4096,65536``), or ``ap.error`` naming the flag."""
     try:

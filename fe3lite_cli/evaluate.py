@@ -88,9 +88,7 @@ def _evaluate(args) -> int:
     out = cli.output_file(Path(args.out) if args.out else run_dir / "eval.json", "--out")
     log_path = None if args.no_log else cli.output_file(Path(args.log) if args.log else out.with_suffix(".mcap"),
                                                         "--log")
-    if log_path is not None and log_path.resolve() == out.resolve():
-        raise cli.OutputError(f"--log {log_path}: is the --out file; give the trajectory log another name "
-                              "(default: the --out name with .mcap)")
+    cli.distinct_outputs(log_path, out, "give the trajectory log another name (default: the --out name with .mcap)")
     try:
         rt = fe3lite.runtime.init(args.device)
     except RuntimeError as e:

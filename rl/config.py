@@ -108,12 +108,13 @@ class TrainConfig:
             _bad("preset", self.preset, f"one of {sorted(PRESETS)}")
         ints = {"seed": 0, "train_scenarios": 1, "train_seed": 0, "val_scenarios": 1, "val_seed": 0, "num_envs": 0,
                 "epochs": 1, "batch_size": 1, "updates_per_step": 0, "replay_size": 1, "warmup_transitions": 1,
-                "eps_anneal_transitions": 1, "torch_threads": 0}
+                "eps_anneal_transitions": 1, "torch_threads": 0, "pool_scenarios": 0, "demo_scenarios": 0,
+                "pretrain_updates": 0}
         for k, lo in ints.items():
             v = getattr(self, k)
             hi = _INT_CAPS.get(k)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
-                _bad(k, v, f"an int >= {lo}" if hi is None else f"an int in {lo}..{hi:_}".replace("_", ","))
+                _bad(k, v, f"an int >= {lo}" if hi is None else f"an int in {lo}..{hi:,}")
         if self.device not in ("cpu", "cuda", "auto"):
             _bad("device", self.device, "'cpu', 'cuda' or 'auto'")
         for k in ("train_side", "val_side"):
@@ -135,11 +136,6 @@ class TrainConfig:
             _bad("learner", self.learner, "'fused' or 'torchrl'")
         if self.train_mix not in ("paper", "mixed", "mixed-late"):
             _bad("train_mix", self.train_mix, "'paper', 'mixed' or 'mixed-late'")
-        for k in ("pool_scenarios", "demo_scenarios", "pretrain_updates"):
-            v = getattr(self, k)
-            hi = _INT_CAPS.get(k)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0 or (hi is not None and v > hi):
-                _bad(k, v, "an int >= 0" if hi is None else f"an int in 0..{hi:_}".replace("_", ","))
         if self.demo_scenarios > max(self.pool_scenarios, self.train_scenarios):
             _bad("demo_scenarios", self.demo_scenarios, "<= the training scenarios (pool_scenarios or train_scenarios)")
         if not (isinstance(self.demo_fraction, (int, float)) and 0 <= self.demo_fraction < 1):
