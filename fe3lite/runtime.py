@@ -29,6 +29,7 @@ class Runtime:
     taichi_version: str
     cpu_threads: int
     taichi_arch: str = ""   # the arch Taichi reports it runs on: "x64", "arm64" or "cuda"
+    debug: bool = False     # Taichi's debug mode (bounds checks): launches take Taichi's own path
 
 
 _runtime = None
@@ -84,7 +85,7 @@ def init(arch: str = "auto", *, cpu_threads: int | None = None, debug: bool = Fa
             device = torch.device("cpu")
             chosen = _taichi_arch()
     _runtime = Runtime(backend=want, device=device, taichi_version=".".join(map(str, ti.__version__)),
-                       cpu_threads=threads, taichi_arch=chosen)
+                       cpu_threads=threads, taichi_arch=chosen, debug=debug)
     return _runtime
 
 
@@ -157,7 +158,10 @@ def launch(kernel, *args, device: torch.device):
     with torch, so work on torch's default stream is ordered with it. Work on a torch side
     stream (``with torch.cuda.stream(s):``) is not: there the launch first waits for what was
     queued on the side stream, and the side stream's later work waits for the launch (CUDA
-    events, no host sync)."""
+    events, no host sync).
+
+    On the CPU backend a kernel is launched through a reused launch context (``_BoundLaunch``):
+    the same kernel, the same arguments, about a tenth of Taichi's per-call cost."""
     if device.type == "cuda":
         stream, default = torch.cuda.current_stream(device), torch.cuda.default_stream(device)
         if stream != default:
@@ -165,4 +169,91 @@ def launch(kernel, *args, device: torch.device):
             kernel(*args)
             stream.wait_stream(default)
             return
-    kernel(*args)
+        kernel(*args)
+        return
+    _launch_cpu(kernel, args)
+
+
+# ------------------------------------------------------------ CPU launches ----------
+# Taichi's Python launch path costs about 250 us per call on a 2-core x86 VM, whatever the
+# batch: it rebuilds the argument buffer from scratch (type checks, template lookup, one
+# context per call). The simulator launches the same kernels on the same buffers every step,
+# so the context is built once per kernel and argument signature (dtypes, ndims, scalar
+# types: what selects Taichi's compiled instantiation) and only the arguments that changed
+# (a tensor's address or shape, a scalar's value) are written into it again. The first call
+# of each signature goes through Taichi's own path, which checks the arguments and compiles.
+_BOUND: dict = {}   # (kernel, signature) -> _BoundLaunch, or kernel -> None where it cannot be bound
+
+
+def _signature(args):
+    return tuple((a.dtype, a.dim(), a.device.type, a.is_contiguous()) if isinstance(a, torch.Tensor) else type(a)
+                 for a in args)
+
+
+def _launch_cpu(kernel, args):
+    if _BOUND.get(kernel, False) is None or (_runtime is not None and _runtime.debug):
+        kernel(*args)
+        return
+    key = (kernel, _signature(args))
+    bound = _BOUND.get(key)
+    if bound is None:
+        kernel(*args)           # Taichi's own path: checks, compiles and runs this signature once
+        try:
+            _BOUND[key] = _BoundLaunch(kernel, args)
+        except (AttributeError, TypeError, KeyError):   # a Taichi without these internals, or templates
+            _BOUND[kernel] = None
+        return
+    bound(args)
+
+
+class _BoundLaunch:
+    """One compiled instantiation of a kernel with a launch context that is kept between calls.
+
+    Holds only what Taichi's ``Kernel.launch_kernel`` computes from the arguments: the compiled
+    kernel data and, per argument, the setter that writes it into the context (external arrays
+    by address, byte size and shape, like Taichi's own path for contiguous host tensors)."""
+
+    def __init__(self, kernel, args):
+        import threading
+
+        from taichi.lang import impl
+        from taichi.types import primitive_types
+        from taichi.types.utils import is_signed
+        from taichi.lang.util import cook_dtype
+
+        primal = kernel._primal
+        t_kernel = primal.compiled_kernels[primal.ensure_compiled(*args)]
+        self._prog = impl.get_runtime().prog
+        self._compiled = self._prog.compile_kernel(self._prog.config(), self._prog.get_device_caps(), t_kernel)
+        self._ctx = t_kernel.make_launch_context()
+        self._lock = threading.Lock()
+        self._scalars = []
+        for i, (arg, a) in enumerate(zip(primal.arguments, args)):
+            if isinstance(a, torch.Tensor):
+                continue
+            ann = arg.annotation
+            if id(ann) in primitive_types.real_type_ids:
+                self._scalars.append((i, self._ctx.set_arg_float, float))
+            elif id(ann) in primitive_types.integer_type_ids:
+                signed = is_signed(cook_dtype(ann))
+                self._scalars.append((i, self._ctx.set_arg_int if signed else self._ctx.set_arg_uint, int))
+            else:
+                raise TypeError(f"argument {arg.name} of {primal.func.__name__}: {ann} is not bound")
+        self._tensors = [i for i, a in enumerate(args) if isinstance(a, torch.Tensor)]
+        self._set = {}          # argument index -> (address, shape) written into the context
+        self._args = ()         # the tensors whose addresses the context holds, kept alive
+
+    def __call__(self, args):
+        with self._lock:
+            ctx = self._ctx
+            for i in self._tensors:
+                a = args[i]
+                where = (a.data_ptr(), a.shape)
+                if self._set.get(i) != where:
+                    ctx.set_arg_external_array_with_shape((i,), where[0], a.element_size() * a.nelement(),
+                                                          tuple(a.shape), 0)
+                    self._set[i] = where
+            for i, setter, cast in self._scalars:
+                setter((i,), cast(args[i]))
+            self._args = args
+            self._prog.launch_kernel(self._compiled, ctx)

@@ -1,0 +1,104 @@
+"""CPU launches through a reused launch context (runtime._BoundLaunch) against Taichi's own path.
+
+The bound launch must give the same bits as a fresh Taichi launch whatever changes between calls:
+new action and mask tensors every step, scalar arguments, two simulators of different batch
+sizes sharing the kernels, and a tensor of another dtype (which Taichi's path must then check).
+"""
+
+import pytest
+import torch
+
+import fe3lite
+from fe3lite import runtime
+from fe3lite import _kernels as K
+from fe3lite.layout import F, Phase
+
+BUFFERS = ("state", "flags", "obs")
+
+
+@pytest.fixture
+def plain(monkeypatch):
+    """Every CPU launch through Taichi's own path (a fresh context per call)."""
+    def use_plain():
+        monkeypatch.setattr(runtime, "_launch_cpu", lambda kernel, args: kernel(*args))
+    return use_plain
+
+
+def drive(make_sim, family, params, seed):
+    """Steps with fresh action tensors, auto-resets, masked resets with fresh masks and fly-outs
+    with varying max_steps on two simulators of different sizes, interleaved; returns the
+    buffers after every call."""
+    sims = [make_sim(b) for b in (5, 12)]
+    srcs = [fe3lite.generate(family, s.batch_size, seed=seed + j, params=params).tensor(s.device)
+            for j, s in enumerate(sims)]
+    g = torch.Generator().manual_seed(seed)
+    seen = []
+
+    def record(s):
+        seen.append({n: getattr(s, n).clone() for n in BUFFERS})
+
+    for s, src in zip(sims, srcs):
+        s.reset(src)
+    for k in range(60):
+        for s, src in zip(sims, srcs):
+            # wide turns, so that episodes end (and fly out) within the run
+            s.step(torch.randint(s.n_actions - 12, s.n_actions, (s.batch_size,), generator=g))
+            record(s)
+            if k % 2 == 0:
+                s.flyout(s.flags[:, F.phase] == Phase.ENDED, max_steps=1 + k % 4)
+                record(s)
+                s.reset(src, s.flags[:, F.phase] != Phase.CONNECTED)
+            else:
+                s.auto_reset(src)
+            record(s)
+    return seen
+
+
+@pytest.mark.parametrize("family,params,make_sim", [
+    ("paper", None, lambda b: fe3lite.Simulator(b)),
+    ("multi", {"n_intruders": 3},
+     lambda b: fe3lite.sim.MultiSimulator(b, fe3lite.SimConfig(n_intruders=3))),
+])
+def test_bound_launches_are_bit_identical_to_taichi_launches(plain, family, params, make_sim):
+    fe3lite.runtime.init("cpu")
+    bound = drive(make_sim, family, params, seed=11)
+    plain()
+    fresh = drive(make_sim, family, params, seed=11)
+    for b, f in zip(bound, fresh):
+        for n in BUFFERS:
+            assert torch.equal(b[n], f[n]), n
+    # the runs did something: episodes ended, flew out and were replaced
+    assert int(bound[-1]["flags"][:, F.decisions_total].sum()) > 40
+    assert any(bool(((b["flags"][:, F.phase] == Phase.FLYOUT) | (b["flags"][:, F.phase] == Phase.FLYOUT_DONE)).any())
+               for b in bound)
+
+
+def test_a_tensor_of_another_dtype_goes_through_taichis_checks():
+    fe3lite.runtime.init("cpu")
+    sim = fe3lite.Simulator(4)
+    vh = torch.full((4,), 10.0)
+    out = torch.zeros(4)
+    args = (sim.params, vh, torch.zeros(4), torch.zeros(4), out)
+    for _ in range(2):                        # the second call is a bound launch
+        runtime.launch(K.power_kernel, *args, device=sim.device)
+    expected = out.clone()
+    assert torch.all(expected > 0)
+    with pytest.raises(Exception, match="(?i)f32|float|dtype|type"):
+        runtime.launch(K.power_kernel, sim.params, vh.double(), *args[2:], device=sim.device)
+    out.zero_()
+    runtime.launch(K.power_kernel, *args, device=sim.device)
+    assert torch.equal(out, expected)
+
+
+def test_a_kernel_reads_the_tensor_it_is_given_now():
+    """A new tensor at a new address (or of a new length) replaces the one a bound launch held."""
+    fe3lite.runtime.init("cpu")
+    sim = fe3lite.Simulator(4)
+    firsts = []
+    for n, v in ((4, 10.0), (4, 14.0), (7, 18.0), (7, 18.0)):
+        vh, out, fresh = torch.full((n,), v), torch.zeros(n), torch.zeros(n)
+        runtime.launch(K.power_kernel, sim.params, vh, torch.zeros(n), torch.zeros(n), out, device=sim.device)
+        K.power_kernel(sim.params, vh, torch.zeros(n), torch.zeros(n), fresh)     # Taichi's own path
+        assert torch.equal(out, fresh) and torch.all(out > 0)
+        firsts.append(float(out[0]))
+    assert len(set(firsts)) == 3
