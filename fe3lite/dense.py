@@ -360,14 +360,14 @@ class DenseSim:
             self.acf[:, AF.airborne] = 1
             self.acf[:, AF.flight] = 1
         else:
-            self._dk.fill_kernel(self.prm, self.ptab, self.ac, self.acf, self.seed)
+            runtime.launch(self._dk.fill_kernel, self.prm, self.ptab, self.ac, self.acf, self.seed, device=self.device)
         self.acf[:, AF.action] = self.config.n_actions // 2
-        self._dk.bin_kernel(self.prm, self.ac, self.acf, self.idx, self.grid)
+        runtime.launch(self._dk.bin_kernel, self.prm, self.ac, self.acf, self.idx, self.grid, device=self.device)
 
     # -------------------------------------------------------------- stepping ---
     def _launch(self, ac, acf, met, pairs, *, detect, advance, record=False):
-        self._dk.step_kernel(self.prm, self.ptab, ac, acf, self.idx, self.grid, self.srt, met, self.obs, pairs,
-                             self.seed, detect, advance, record)
+        runtime.launch(self._dk.step_kernel, self.prm, self.ptab, ac, acf, self.idx, self.grid, self.srt, met,
+                       self.obs, pairs, self.seed, detect, advance, record, device=self.device)
 
     def step(self, steps: int = 1, policy=None):
         """Advance ``steps`` steps: sort into cells, detect (and resolve), fly."""

@@ -178,30 +178,42 @@ def launch(kernel, *args, device: torch.device):
 # Taichi's Python launch path costs about 250 us per call on a 2-core x86 VM, whatever the
 # batch: it rebuilds the argument buffer from scratch (type checks, template lookup, one
 # context per call). The simulator launches the same kernels on the same buffers every step,
-# so the context is built once per kernel and argument signature (dtypes, ndims, scalar
-# types: what selects Taichi's compiled instantiation) and only the arguments that changed
-# (a tensor's address or shape, a scalar's value) are written into it again. The first call
-# of each signature goes through Taichi's own path, which checks the arguments and compiles.
-_BOUND: dict = {}   # (kernel, signature) -> _BoundLaunch, or kernel -> None where it cannot be bound
+# so the context is built once per kernel and argument signature (what selects Taichi's
+# compiled instantiation: tensor dtypes and ndims, scalar types, template values) and only the
+# arguments that changed (a tensor's address or shape, a scalar's value) are written into it
+# again. The first call of each signature goes through Taichi's own path, which checks the
+# arguments and compiles.
+_BOUND: dict = {}       # (kernel, signature) -> _BoundLaunch
+_TEMPLATES: dict = {}   # kernel -> positions of its ti.template() arguments, or None: not bindable
 
 
-def _signature(args):
-    return tuple((a.dtype, a.dim(), a.device.type, a.is_contiguous()) if isinstance(a, torch.Tensor) else type(a)
-                 for a in args)
+def _template_positions(kernel):
+    try:
+        from taichi.types import template
+
+        return frozenset(i for i, a in enumerate(kernel._primal.arguments) if isinstance(a.annotation, template))
+    except (AttributeError, ImportError):   # a Taichi without these internals: its own path only
+        return None
 
 
 def _launch_cpu(kernel, args):
-    if _BOUND.get(kernel, False) is None or (_runtime is not None and _runtime.debug):
+    templates = _TEMPLATES.get(kernel, False)
+    if templates is False:
+        templates = _TEMPLATES[kernel] = _template_positions(kernel)
+    if templates is None or (_runtime is not None and _runtime.debug):
         kernel(*args)
         return
-    key = (kernel, _signature(args))
+    signature = tuple(a if i in templates else
+                      (a.dtype, a.dim(), a.device.type, a.is_contiguous()) if isinstance(a, torch.Tensor) else type(a)
+                      for i, a in enumerate(args))
+    key = (kernel, signature)
     bound = _BOUND.get(key)
     if bound is None:
         kernel(*args)           # Taichi's own path: checks, compiles and runs this signature once
         try:
-            _BOUND[key] = _BoundLaunch(kernel, args)
-        except (AttributeError, TypeError, KeyError):   # a Taichi without these internals, or templates
-            _BOUND[kernel] = None
+            _BOUND[key] = _BoundLaunch(kernel, args, templates)
+        except (AttributeError, TypeError, KeyError):   # internals that differ: Taichi's own path from now on
+            _TEMPLATES[kernel] = None
         return
     bound(args)
 
@@ -211,15 +223,16 @@ class _BoundLaunch:
 
     Holds only what Taichi's ``Kernel.launch_kernel`` computes from the arguments: the compiled
     kernel data and, per argument, the setter that writes it into the context (external arrays
-    by address, byte size and shape, like Taichi's own path for contiguous host tensors)."""
+    by address, byte size and shape, like Taichi's own path for contiguous host tensors).
+    Template arguments are compiled in and take no context slot."""
 
-    def __init__(self, kernel, args):
+    def __init__(self, kernel, args, templates):
         import threading
 
         from taichi.lang import impl
+        from taichi.lang.util import cook_dtype
         from taichi.types import primitive_types
         from taichi.types.utils import is_signed
-        from taichi.lang.util import cook_dtype
 
         primal = kernel._primal
         t_kernel = primal.compiled_kernels[primal.ensure_compiled(*args)]
@@ -227,33 +240,36 @@ class _BoundLaunch:
         self._compiled = self._prog.compile_kernel(self._prog.config(), self._prog.get_device_caps(), t_kernel)
         self._ctx = t_kernel.make_launch_context()
         self._lock = threading.Lock()
-        self._scalars = []
+        self._tensors, self._scalars = [], []
+        slot = 0
         for i, (arg, a) in enumerate(zip(primal.arguments, args)):
-            if isinstance(a, torch.Tensor):
+            if i in templates:
                 continue
             ann = arg.annotation
-            if id(ann) in primitive_types.real_type_ids:
-                self._scalars.append((i, self._ctx.set_arg_float, float))
+            if isinstance(a, torch.Tensor):
+                self._tensors.append((i, slot))
+            elif id(ann) in primitive_types.real_type_ids:
+                self._scalars.append((i, slot, self._ctx.set_arg_float, float))
             elif id(ann) in primitive_types.integer_type_ids:
                 signed = is_signed(cook_dtype(ann))
-                self._scalars.append((i, self._ctx.set_arg_int if signed else self._ctx.set_arg_uint, int))
+                self._scalars.append((i, slot, self._ctx.set_arg_int if signed else self._ctx.set_arg_uint, int))
             else:
                 raise TypeError(f"argument {arg.name} of {primal.func.__name__}: {ann} is not bound")
-        self._tensors = [i for i, a in enumerate(args) if isinstance(a, torch.Tensor)]
-        self._set = {}          # argument index -> (address, shape) written into the context
+            slot += 1
+        self._set = {}          # context slot -> (address, shape) written into it
         self._args = ()         # the tensors whose addresses the context holds, kept alive
 
     def __call__(self, args):
         with self._lock:
             ctx = self._ctx
-            for i in self._tensors:
+            for i, slot in self._tensors:
                 a = args[i]
                 where = (a.data_ptr(), a.shape)
-                if self._set.get(i) != where:
-                    ctx.set_arg_external_array_with_shape((i,), where[0], a.element_size() * a.nelement(),
+                if self._set.get(slot) != where:
+                    ctx.set_arg_external_array_with_shape((slot,), where[0], a.element_size() * a.nelement(),
                                                           tuple(a.shape), 0)
-                    self._set[i] = where
-            for i, setter, cast in self._scalars:
-                setter((i,), cast(args[i]))
+                    self._set[slot] = where
+            for i, slot, setter, cast in self._scalars:
+                setter((slot,), cast(args[i]))
             self._args = args
             self._prog.launch_kernel(self._compiled, ctx)

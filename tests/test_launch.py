@@ -102,3 +102,30 @@ def test_a_kernel_reads_the_tensor_it_is_given_now():
         assert torch.equal(out, fresh) and torch.all(out > 0)
         firsts.append(float(out[0]))
     assert len(set(firsts)) == 3
+
+
+def dense_run(resolver, policy=None):
+    from fe3lite import dense
+
+    sim = dense.DenseSim(dense.DenseConfig(resolver=resolver), dense.crossing_pairs(60, seed=3), arch="cpu")
+    seen = []
+    for _ in range(6):
+        sim.step(5, policy=policy)
+        seen.append((sim.ac.clone(), sim.acf.clone(), sim.met.clone(), sim.conflict_pairs()))
+    return seen
+
+
+@pytest.mark.parametrize("resolver", ["mvp", "policy"])
+def test_dense_bound_launches_keep_template_instantiations_apart(plain, resolver):
+    """The dense step kernel's template arguments (detect / advance / record) select different
+    compiled kernels: each is bound on its own and gives Taichi's bits."""
+    fe3lite.runtime.init("cpu")
+    policy = (lambda obs: torch.full((obs.shape[0],), 7, dtype=torch.int64)) if resolver == "policy" else None
+    bound = dense_run(resolver, policy)
+    plain()
+    fresh = dense_run(resolver, policy)
+    for b, f in zip(bound, fresh):
+        for x, y in zip(b[:3], f[:3]):
+            assert torch.equal(x, y)
+        assert (b[3] == f[3]).all() and b[3].shape == f[3].shape
+    assert len(bound[-1][3]) > 0 or int(bound[-1][2].sum()) > 0
