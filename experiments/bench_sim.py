@@ -17,14 +17,15 @@ Prints a table, then one JSON line with the machine, backend, versions and the n
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 
+import fe3lite  # noqa: I001  (first: it sets OMP_WAIT_POLICY before torch's OpenMP runtime loads)
 import numpy as np
 import torch
 
-import fe3lite
 from fe3lite.layout import F, Phase
 from fe3lite.reference import ReferenceSim
 
@@ -228,7 +229,8 @@ def main():
         "taichi_arch": rt.taichi_arch,
         "cpu_threads": rt.cpu_threads, "versions": fe3lite.runtime.versions(),
         "settings": {"repeats": args.repeats, "steps": args.steps, "decision_dt_s": cfg.decision_dt_s,
-                     "n_substeps": cfg.n_substeps, "seed": args.seed},
+                     "n_substeps": cfg.n_substeps, "seed": args.seed, "torch_threads": torch.get_num_threads(),
+                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")},
         "results": results, "intruders": multi, "twin": twin,
     }
     print(json.dumps(record))

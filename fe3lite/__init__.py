@@ -13,6 +13,11 @@ import os
 
 # Taichi prints a banner on import; fe3lite keeps it quiet unless asked for
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+# torch's OpenMP workers spin for a while after each parallel operation, on the cores the
+# simulator's Taichi threads need (on 2 cores a masked reset after one torch op then took
+# 1.8x as long); waiting passively hands the cores back. It takes effect only where fe3lite
+# is imported before torch; otherwise set it in the environment or use torch.set_num_threads(1).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 _EXPORTS = {
     "ConfigError": "config", "PowerConfig": "config", "RewardConfig": "config", "SimConfig": "config",
