@@ -129,3 +129,17 @@ def test_dense_bound_launches_keep_template_instantiations_apart(plain, resolver
             assert torch.equal(x, y)
         assert (b[3] == f[3]).all() and b[3].shape == f[3].shape
     assert len(bound[-1][3]) > 0 or int(bound[-1][2].sum()) > 0
+
+
+@pytest.mark.parametrize("given,expected", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_importing_fe3lite_makes_openmp_wait_passively_unless_told_otherwise(given, expected):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    out = subprocess.run([sys.executable, "-c", "import os, fe3lite; print(os.environ['OMP_WAIT_POLICY'])"],
+                         env=env, capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split()[-1] == expected
