@@ -395,6 +395,9 @@ class DenseSim:
             raise PolicyError(f"policy output: expected a torch tensor, got {type(out).__name__}")
         m, na = rows.numel(), self.config.n_actions
         if out.shape == (m, na) and out.dtype.is_floating_point:
+            if bool(torch.isnan(out).any()):
+                raise PolicyError(f"policy output: the ({m}, {na}) Q-values contain NaN; every value must be a "
+                                  "number (argmax would pick an arbitrary action)")
             out = out.argmax(1)
         if out.shape != (m,) or out.dtype not in (torch.int64, torch.int32):
             raise PolicyError(f"policy output: expected ({m},) int64 action indices or ({m}, {na}) float Q-values, "

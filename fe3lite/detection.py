@@ -12,6 +12,10 @@ from .units import NMAC_HEIGHT_M
 OUTPUTS = ("t_cpa", "d_cpa", "t_in", "t_out", "in_conflict")
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_s,
            broadcast_range_m=math.inf, vertical_m=NMAC_HEIGHT_M, own_alt=None, intruder_alt=None,
            own_vs=None, intruder_vs=None, check: bool = True) -> dict:
@@ -42,9 +46,9 @@ def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_
         check_tensor(name, t, dtype=torch.float32, shape=(b,), device=dev)
         vert[name] = t
     for name, v in (("radius_m", radius_m), ("lookahead_s", lookahead_s), ("vertical_m", vertical_m)):
-        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        if not _number(v) or not math.isfinite(v) or v <= 0:
             raise ValueError(f"{name}={v!r} is invalid: must be a finite number > 0")
-    if not isinstance(broadcast_range_m, (int, float)) or not broadcast_range_m > 0:
+    if not _number(broadcast_range_m) or not broadcast_range_m > 0:
         raise ValueError(f"broadcast_range_m={broadcast_range_m!r} is invalid: must be > 0 (inf allowed)")
     for name, t in (("own_pos", own_pos), ("own_vel", own_vel), ("intruder_pos", intruder_pos),
                     ("intruder_vel", intruder_vel), *vert.items()) if check else ():

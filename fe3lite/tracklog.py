@@ -368,7 +368,8 @@ class TrackLogger:
         self.origin = check_origin(origin)
         if metadata is not None and not isinstance(metadata, dict):
             raise TrackLogError(f"metadata: expected a dict, got {type(metadata).__name__}")
-        if max_scenarios is not None and (not isinstance(max_scenarios, int) or max_scenarios < 0):
+        if max_scenarios is not None and (not isinstance(max_scenarios, int) or isinstance(max_scenarios, bool)
+                                          or max_scenarios < 0):
             raise TrackLogError(f"max_scenarios={max_scenarios!r} is invalid: must be an int >= 0 or None")
         if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
             raise TrackLogError(f"first_index={first_index!r} is invalid: must be an int >= 0")

@@ -147,6 +147,15 @@ def test_booleans_are_not_numbers_and_a_fifo_is_not_a_scenario_file(tmp_path):
             make()
     with pytest.raises(ScenarioError, match="params.cruise_alt_m=True is invalid"):
         PaperParams(cruise_alt_m=True)
+    z = torch.zeros(2, 2)
+    for kw in ({"radius_m": True}, {"lookahead_s": True}, {"broadcast_range_m": True}):
+        args = {"radius_m": 50.0, "lookahead_s": 30.0, **kw}
+        with pytest.raises(ValueError, match=f"{next(iter(kw))}=True is invalid"):
+            fe3lite.detect(z, z, z, z, **args)
+    from fe3lite.tracklog import TrackLogError, TrackLogger
+
+    with pytest.raises(TrackLogError, match="max_scenarios=True is invalid"):
+        TrackLogger(tmp_path / "t.mcap", max_scenarios=True)
     fifo = tmp_path / "pipe.json"
     os.mkfifo(fifo)
     with pytest.raises(ScenarioError, match="pipe.json: not a regular file"):

@@ -186,6 +186,7 @@ def test_policy_gets_ten_features_and_its_actions_are_flown():
     (lambda o: [0] * o.shape[0], "expected a torch tensor"),
     (lambda o: torch.zeros(o.shape[0], 3), r"expected \(\d+,\) int64"),
     (lambda o: torch.full((o.shape[0],), 91), r"must be in 0\.\.90"),
+    (lambda o: torch.full((o.shape[0], 91), float("nan")), r"Q-values contain NaN"),
 ])
 def test_policy_bad_output_is_a_clear_error(bad, match):
     sim = dense.DenseSim(dense.DenseConfig(resolver="policy"), dense.crossing_pairs(100, seed=1), arch="cpu")
