@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from .config import SimConfig
+from .config import ConfigError, SimConfig
 from .layout import OBS, Column, Layout
 
 PARAMS = Layout([
@@ -92,4 +92,44 @@ def pack(cfg: SimConfig) -> np.ndarray:
     for k, (lo, hi) in enumerate(cfg.observation_bounds()):
         out[OBS_BOUNDS + 2 * k] = lo
         out[OBS_BOUNDS + 2 * k + 1] = hi
+    _check_float32(values, cfg.observation_bounds())
     return out
+
+
+F32 = np.finfo(np.float32)
+# where each entry of the parameter vector comes from, for the error of a value float32 cannot hold
+_SOURCES = {
+    "substep_dt": "SimConfig.substep_dt_s", "decision_dt": "SimConfig.decision_dt_s",
+    "turn_max_rad": "SimConfig.max_heading_rate_deg_s x substep_dt_s", "nmac_radius": "SimConfig.nmac_radius_m",
+    "nmac_height": "SimConfig.nmac_height_m", "broadcast_range": "SimConfig.broadcast_range_m",
+    "lookahead": "SimConfig.lookahead_s", "resolve_radius": "SimConfig.nmac_radius_m x (1 + resolution_margin)",
+    "agent_time_limit": "SimConfig.agent_time_limit_s", "sim_time_limit": "SimConfig.sim_time_limit_s",
+    "offset_step_deg": "SimConfig.offset_step_deg", "mass": "PowerConfig.mass_kg",
+    "rotor_radius": "PowerConfig.rotor_diameter_m / 2", "front_plate": "PowerConfig.front_plate_area_m2",
+    "top_plate": "PowerConfig.top_plate_area_m2", "rho": "PowerConfig.air_density_kg_m3",
+    "gravity": "PowerConfig.gravity_m_s2", "kappa": "PowerConfig.kappa", "profile_k": "PowerConfig.profile_mu_factor",
+    "profile_coef": "the profile power at hover (PowerConfig n_rotors x solidity x blade_cd0 / 8 x air_density_kg_m3 "
+                    "x rotor disc area x tip_speed_m_s^3)",
+    "tip_speed": "PowerConfig.tip_speed_m_s", "eta_e": "PowerConfig.electrical_efficiency",
+    "late_threshold": "RewardConfig.late_threshold_s", "energy_unit": "RewardConfig.energy_unit_j",
+    "distance_unit": "RewardConfig.distance_unit_m",
+}
+
+
+def _check_float32(values: dict, bounds):
+    """Every value the kernels read must survive the cast to float32: 0, or a normal float32
+    (an underflow to 0 or a subnormal divides into inf, an overflow is inf), and each
+    observation column's high - low must be a positive finite float32."""
+    for name, v in values.items():
+        v = float(v)
+        if math.isfinite(v) and v != 0.0 and not F32.tiny <= abs(v) <= F32.max:
+            where = _SOURCES.get(name, f"RewardConfig.{name}" if name.startswith("w_") or name == "terminal_base"
+                                 else name)
+            raise ConfigError(f"{where}={v!r} is invalid: the kernels compute in float32, so its magnitude must be "
+                              f"0 or in [{F32.tiny:.4g}, {F32.max:.4g}]")
+    for col, (lo, hi) in zip(OBS.columns, bounds):
+        with np.errstate(over="ignore"):
+            width = np.float32(hi) - np.float32(lo) if max(abs(lo), abs(hi)) <= F32.max else np.float32("inf")
+        if not (np.isfinite(width) and width > 0):
+            raise ConfigError(f"SimConfig.obs_bounds[{col.name!r}]=({lo!r}, {hi!r}) is invalid: high - low must be a "
+                              "positive finite float32 (the kernels scale the observation in float32)")

@@ -23,7 +23,7 @@ import torch
 from . import _kernels as K
 from . import _multi_kernels as MK
 from . import runtime
-from .config import SimConfig
+from .config import ConfigError, SimConfig
 from .layout import FLAGS, INTRUDER, STATE, F, Phase, S, buffer_column
 from .params import pack
 from .scenarios import ScenarioSet, validate_table
@@ -80,12 +80,43 @@ class Simulator:
                              "visible GPU); choose the GPU with CUDA_VISIBLE_DEVICES")
         self.batch_size = batch_size
         self.params = torch.tensor(pack(self.config), dtype=torch.float32, device=self.device)
+        self._check_float32_model()
         self.state = torch.zeros(batch_size, len(STATE), dtype=torch.float32, device=self.device)
         self.flags = torch.zeros(batch_size, len(FLAGS), dtype=torch.int32, device=self.device)
         self.obs = torch.zeros(batch_size, self.config.obs_dim, dtype=torch.float32, device=self.device)
         self._all = torch.ones(batch_size, dtype=torch.bool, device=self.device)
         self.n_actions = self.config.n_actions
         self._full_flyout = math.ceil(self.config.sim_time_limit_s / self.config.decision_dt_s) + 1
+
+    def _check_float32_model(self):
+        """Refuse a power model or reward that the float32 kernels cannot compute: the power
+        required over the scenarios' airspeeds (1-60 m/s; at the maximum turn rate too where the
+        turn load is modelled) must be finite and positive, and the largest reward terms an
+        episode can reach must stay below 1e30."""
+        cfg = self.config
+        speeds = torch.linspace(1.0, 60.0, 60, device=self.device)
+        zero = torch.zeros_like(speeds)
+        yaw = zero + math.radians(cfg.max_heading_rate_deg_s) * cfg.power.include_turn_load
+        power = torch.empty_like(speeds)
+        runtime.launch(K.power_kernel, self.params, speeds, zero, yaw, power, device=self.device)
+        power = power.cpu().double()
+        bad = ~(torch.isfinite(power) & (power > 0))
+        if bool(bad.any()):
+            v = float(speeds[int(bad.nonzero()[0, 0])])
+            raise ConfigError(f"SimConfig.power={cfg.power!r} is invalid: in float32 its power required at {v:g} m/s "
+                              f"is {float(power[bad][0])!r}; it must be finite and > 0 over 1-60 m/s (a mass, "
+                              "area, density or speed too large or too small for float32)")
+        rc = cfg.reward
+        energy = float(power.max()) * cfg.sim_time_limit_s / rc.energy_unit_j
+        terms = {"energy": energy * max(abs(rc.w_energy), abs(rc.w_energy_to_go), abs(rc.w_extra_energy)),
+                 "progress": abs(rc.w_progress) * 1e6 / rc.distance_unit_m,   # 1,000 km: beyond any route
+                 # of a scenario table (|coordinates| <= 100 km)
+                 "terminal": abs(rc.terminal_base) + abs(rc.w_late) + abs(rc.w_nmac)}
+        for name, v in terms.items():
+            if not v <= 1e30:
+                raise ConfigError(f"SimConfig.reward={rc!r} is invalid: its {name} terms can reach {v:.3g} per "
+                                  "episode, beyond what float32 rewards and returns hold (at most 1e30; check "
+                                  "energy_unit_j, distance_unit_m and the weights)")
 
     # ------------------------------------------------------------------ columns ---
     def column(self, name: str) -> torch.Tensor:

@@ -160,3 +160,34 @@ def test_booleans_are_not_numbers_and_a_fifo_is_not_a_scenario_file(tmp_path):
     os.mkfifo(fifo)
     with pytest.raises(ScenarioError, match="pipe.json: not a regular file"):
         ScenarioSet.load(fifo)                                  # refused at once, not a blocking read
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: fe3lite.SimConfig(power=fe3lite.PowerConfig(mass_kg=1e30)), r"SimConfig.power=.* is invalid: in float32"),
+    (lambda: fe3lite.SimConfig(power=fe3lite.PowerConfig(mass_kg=1e39)), r"PowerConfig.mass_kg=1e\+39 is invalid"),
+    (lambda: fe3lite.SimConfig(power=fe3lite.PowerConfig(air_density_kg_m3=1e-40)),
+     r"PowerConfig.air_density_kg_m3=1e-40 is invalid: the kernels compute in float32"),
+    (lambda: fe3lite.SimConfig(reward=fe3lite.RewardConfig(energy_unit_j=1e-45)),
+     r"RewardConfig.energy_unit_j=1e-45 is invalid"),
+    (lambda: fe3lite.SimConfig(reward=fe3lite.RewardConfig(energy_unit_j=1e-30)),
+     r"SimConfig.reward=.* is invalid: its energy terms can reach"),
+    (lambda: fe3lite.SimConfig(reward=fe3lite.RewardConfig(w_nmac=-1e35)),
+     r"SimConfig.reward=.* is invalid: its terminal terms"),
+    (lambda: fe3lite.SimConfig(obs_bounds={"own_x": (-1e39, 1e39)}),
+     r"SimConfig.obs_bounds\['own_x'\]=.* is invalid: high - low must be a positive finite float32"),
+    (lambda: fe3lite.SimConfig(obs_bounds={"own_x": (1e6, 1e6 + 0.01)}),
+     r"SimConfig.obs_bounds\['own_x'\]=.* is invalid"),
+])
+def test_configs_the_float32_kernels_cannot_compute_are_refused(make, match):
+    """Values that overflow or underflow float32, in the parameters or in the power model and
+    reward they give, are refused when the simulator is built, instead of NaN rewards."""
+    with pytest.raises(ConfigError, match=match):
+        fe3lite.Simulator(2, make())
+
+
+def test_large_but_computable_configs_are_accepted():
+    sim = fe3lite.Simulator(2, fe3lite.SimConfig(power=fe3lite.PowerConfig(mass_kg=5000.0, rotor_diameter_m=8.0)))
+    src = fe3lite.generate("paper", 2, seed=0)
+    sim.reset(src)
+    sim.step(torch.full((2,), 45, dtype=torch.int64))
+    assert bool(torch.isfinite(sim.reward).all())
