@@ -256,8 +256,10 @@ class _BoundLaunch:
             else:
                 raise TypeError(f"argument {arg.name} of {primal.func.__name__}: {ann} is not bound")
             slot += 1
-        self._set = {}          # context slot -> (address, shape) written into it
-        self._args = ()         # the tensors whose addresses the context holds, kept alive
+        # context slot -> (address, shape) written into it. Every call compares these with the
+        # tensors it is given and rewrites what differs, so a launch only ever uses addresses of
+        # tensors its caller holds; the context keeps no tensor alive.
+        self._set = {}
 
     def __call__(self, args):
         with self._lock:
@@ -271,5 +273,4 @@ class _BoundLaunch:
                     self._set[slot] = where
             for i, slot, setter, cast in self._scalars:
                 setter((slot,), cast(args[i]))
-            self._args = args
             self._prog.launch_kernel(self._compiled, ctx)

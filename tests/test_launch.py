@@ -143,3 +143,18 @@ def test_importing_fe3lite_makes_openmp_wait_passively_unless_told_otherwise(giv
     out = subprocess.run([sys.executable, "-c", "import os, fe3lite; print(os.environ['OMP_WAIT_POLICY'])"],
                          env=env, capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.split()[-1] == expected
+
+
+def test_a_bound_launch_keeps_no_simulator_alive():
+    import gc
+    import weakref
+
+    fe3lite.runtime.init("cpu")
+    sim = fe3lite.Simulator(3)
+    sim.reset(fe3lite.generate("paper", 3, seed=0))
+    for _ in range(3):
+        sim.step(torch.full((3,), 45, dtype=torch.int64))
+    state = weakref.ref(sim.state)
+    del sim
+    gc.collect()
+    assert state() is None
