@@ -8,6 +8,8 @@ reset given the mask as a tensor (``reset(src, ~sim.connected)``, one torch oper
 Only real decisions are counted: the sum of the ``decisions_total`` flag column, which the
 step kernel increments for connected rows only. The float64 NumPy twin
 (``fe3lite.reference``) does the same kind of work on a few rows as the in-run baseline.
+The cost of one kernel launch at B = 1 is timed through ``fe3lite.runtime.launch`` and through
+Taichi's own launch path, alternated.
 
     uv run python experiments/bench_sim.py                      # B = 256 ... 262144
     uv run python experiments/bench_sim.py --sizes 4096,65536 --repeats 7 --steps 40
@@ -132,6 +134,38 @@ def bench_intruders(k, batch, steps, repeats, stagger, seed, backend):
             "decisions_per_s": [round(r) for r in rates], "cpu_ns_per_decision_median": statistics.median(cpu_ns)}
 
 
+def bench_launch(calls, seed):
+    """The cost of one kernel launch: a step and an auto-reset at B = 1, through
+    ``fe3lite.runtime.launch`` (on the CPU backend: a reused launch context) and through
+    Taichi's own launch path (the kernel called directly), alternated in this run."""
+    from fe3lite import _kernels as K
+
+    sim = fe3lite.Simulator(1)
+    src = fe3lite.generate("paper", 1, seed=seed).tensor(sim.device)
+    sim.reset(src)
+    action = torch.full((1,), sim.n_actions // 2, dtype=torch.int64, device=sim.device)
+    args = (sim.params, sim.state, sim.flags, sim.obs)
+
+    def fresh():
+        K.step_kernel(*args, action)
+        K.reset_unconnected_kernel(*args, src)
+
+    def bound():
+        fe3lite.runtime.launch(K.step_kernel, *args, action, device=sim.device)
+        fe3lite.runtime.launch(K.reset_unconnected_kernel, *args, src, device=sim.device)
+
+    times = {"fe3lite": [], "taichi": []}
+    for k in range(2 * calls + 40):
+        name, fn = ("fe3lite", bound) if k % 2 else ("taichi", fresh)
+        t0 = time.perf_counter()
+        fn()
+        if k >= 40:                          # after compilation and warm-up
+            times[name].append((time.perf_counter() - t0) / 2)
+    med = {k: 1e6 * statistics.median(v) for k, v in times.items()}
+    return {"calls": calls, "us_per_launch_median": med["fe3lite"], "taichi_us_per_launch_median": med["taichi"],
+            "ratio_taichi_over_fe3lite": med["taichi"] / med["fe3lite"]}
+
+
 def bench_twin(rows, steps, stagger, seed):
     twin = ReferenceSim(rows)
     table = fe3lite.generate("paper", rows, seed=seed).table
@@ -161,13 +195,15 @@ def main():
     ap.add_argument("--intruders", default="1,4,16",
                     help="comma-separated K for the multi-intruder simulator (K=1 runs its kernels on pairwise work)")
     ap.add_argument("--intruder-batch", type=int, default=65536, help="batch size of the multi-intruder runs")
+    ap.add_argument("--launches", type=int, default=500,
+                    help="timed launches at B = 1 per launch path (the median is quoted)")
     ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     from fe3lite import cli
 
     sizes = cli.int_list(ap, args.sizes, "--sizes")
-    cli.at_least(ap, twin_rows=(args.twin_rows, 1), seed=(args.seed, 0))
+    cli.at_least(ap, twin_rows=(args.twin_rows, 1), seed=(args.seed, 0), launches=(args.launches, 1))
     try:
         ks = [int(k) for k in args.intruders.split(",") if k]
     except ValueError:
@@ -180,6 +216,7 @@ def main():
     cfg = fe3lite.SimConfig()
 
     twin = bench_twin(args.twin_rows, args.twin_steps, args.stagger, args.seed)
+    launch = bench_launch(args.launches, args.seed)
     results = [bench_kernels(b, args.steps, args.repeats, args.stagger, args.seed, rt.backend) for b in sizes]
     for r in results:
         r["ratio_vs_twin"] = r["decisions_per_s_median"] / twin["decisions_per_s"]
@@ -219,6 +256,10 @@ def main():
         print("x pairwise: the decision rate over the pairwise simulator's with the same masked reset, at the same "
               "B in this run (K = 1 there is the pairwise work through the multi-intruder kernels; K > 1 is more "
               "work per decision)")
+    print(f"kernel launch at B = 1 (a step and an auto-reset, median of {launch['calls']} each): "
+          f"{launch['us_per_launch_median']:.1f} us through fe3lite.runtime.launch, "
+          f"{launch['taichi_us_per_launch_median']:.1f} us through Taichi's own launch path "
+          f"(x{launch['ratio_taichi_over_fe3lite']:.1f})")
     print(f"NumPy twin (float64, {twin['rows']} rows x {twin['steps']} steps, {twin['decisions']} decisions): "
           f"{twin['decisions_per_s']:.0f} decisions/s, {twin['cpu_ns_per_decision'] / 1e3:.0f} CPU us/decision")
     if rt.backend == "cpu":
@@ -231,7 +272,7 @@ def main():
         "settings": {"repeats": args.repeats, "steps": args.steps, "decision_dt_s": cfg.decision_dt_s,
                      "n_substeps": cfg.n_substeps, "seed": args.seed, "torch_threads": torch.get_num_threads(),
                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")},
-        "results": results, "intruders": multi, "twin": twin,
+        "results": results, "intruders": multi, "twin": twin, "launch": launch,
     }
     print(json.dumps(record))
 

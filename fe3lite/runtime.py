@@ -161,7 +161,8 @@ def launch(kernel, *args, device: torch.device):
     events, no host sync).
 
     On the CPU backend a kernel is launched through a reused launch context (``_BoundLaunch``):
-    the same kernel on the same arguments, about 35 us per call instead of about 260 us."""
+    the same kernel on the same arguments, about 40 us per call instead of about 210 us
+    (``experiments/bench_sim.py`` times both)."""
     if device.type == "cuda":
         stream, default = torch.cuda.current_stream(device), torch.cuda.default_stream(device)
         if stream != default:
@@ -175,7 +176,7 @@ def launch(kernel, *args, device: torch.device):
 
 
 # ------------------------------------------------------------ CPU launches ----------
-# Taichi's Python launch path costs about 260 us per call on a 2-core x86 VM, whatever the
+# Taichi's Python launch path costs about 210 us per call on a 2-core x86 VM, whatever the
 # batch: it rebuilds the argument buffer from scratch (type checks, template lookup, one
 # context per call). The simulator launches the same kernels on the same buffers every step,
 # so the context is built once per kernel and argument signature (what selects Taichi's

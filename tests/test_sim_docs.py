@@ -45,7 +45,7 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     monkeypatch.setattr(script.fe3lite.runtime, "versions", lambda: stack)
     monkeypatch.setattr("sys.argv", ["bench_sim.py", "--sizes", "8,16", "--repeats", "2", "--steps", "2",
                                      "--stagger", "3", "--twin-rows", "2", "--twin-steps", "2",
-                                     "--intruders", "1,3", "--intruder-batch", "16"])
+                                     "--intruders", "1,3", "--intruder-batch", "16", "--launches", "5"])
     script.main()
     lines = capsys.readouterr().out.strip().splitlines()
     record = json.loads(lines[-1])
@@ -57,6 +57,9 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     assert [(r["intruders"], r["batch"]) for r in record["intruders"]] == [(1, 16), (3, 16)]
     assert all(r["pair_steps_per_s_median"] == r["intruders"] * r["decisions_per_s_median"] > 0
                for r in record["intruders"])
+    launch = record["launch"]
+    assert launch["calls"] == 5 and launch["us_per_launch_median"] > 0 and launch["taichi_us_per_launch_median"] > 0
+    assert any(line.startswith("kernel launch at B = 1") for line in lines)
 
 
 # ------------------------------------------------------------------ docs/spec.md ------
