@@ -158,3 +158,26 @@ def test_a_bound_launch_keeps_no_simulator_alive():
     del sim
     gc.collect()
     assert state() is None
+
+
+def test_importing_the_rl_package_sets_the_policy_before_torch_loads():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    # an import hook prints the policy at the moment torch starts loading
+    code = """
+import importlib.abc, os, sys
+class AtTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch":
+            print("policy-at-torch", os.environ.get("OMP_WAIT_POLICY"))
+            sys.meta_path.remove(self)
+        return None
+sys.meta_path.insert(0, AtTorch())
+import rl.gym_env
+"""
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                         timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert "policy-at-torch PASSIVE" in out.stdout
