@@ -37,12 +37,11 @@ BlueSky implements it (``bluesky/traffic/asas/mvp.py``), reduced to one resolvin
    ends the episode as soon as the line of sight to the destination is clear.
 """
 
-import math
 from dataclasses import dataclass
 
 import torch
 
-from fe3lite.config import ConfigError
+from fe3lite.config import ConfigError, is_finite_number
 from fe3lite.detection import detect
 from fe3lite.layout import S
 
@@ -67,7 +66,7 @@ class MVPConfig:
 
     def __post_init__(self):
         def finite_pos(name, v):
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            if not (is_finite_number(v) and v > 0):
                 raise ConfigError(f"MVPConfig.{name}={v!r} is invalid: must be a finite number > 0")
 
         finite_pos("margin", self.margin)

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from fe3lite.config import ConfigError, SimConfig
+from fe3lite.config import ConfigError, SimConfig, is_finite_number
 from fe3lite.layout import F, Phase, S
 from fe3lite.sim import Simulator
 
@@ -64,7 +64,7 @@ class OptimalConfig:
 
         for n in ("angle_step_deg", "switch_step_s", "refine_angle_deg"):
             v = getattr(self, n)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            if not (is_finite_number(v) and v > 0):
                 bad(n, "a finite number > 0")
         k = 1.0 / self.angle_step_deg
         if abs(k - round(k)) > 1e-9:

@@ -17,6 +17,15 @@ class ConfigError(ValueError):
     """An invalid configuration value: the message names the field and what is allowed."""
 
 
+def is_number(v) -> bool:
+    """v is a real number given as an int or a float; a bool is not a number here."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def is_finite_number(v) -> bool:
+    return is_number(v) and math.isfinite(v)
+
+
 def _check(cond: bool, name: str, value, allowed: str):
     if not cond:
         raise ConfigError(f"{name}={value!r} is invalid: must be {allowed}")
@@ -25,15 +34,13 @@ def _check(cond: bool, name: str, value, allowed: str):
 def _finite_positive(obj, *names):
     for n in names:
         v = getattr(obj, n)
-        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
-               f"{type(obj).__name__}.{n}", v, "a finite number > 0")
+        _check(is_finite_number(v) and v > 0, f"{type(obj).__name__}.{n}", v, "a finite number > 0")
 
 
 def _finite(obj, *names):
     for n in names:
         v = getattr(obj, n)
-        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
-               f"{type(obj).__name__}.{n}", v, "a finite number")
+        _check(is_finite_number(v), f"{type(obj).__name__}.{n}", v, "a finite number")
 
 
 @dataclass(frozen=True)
@@ -67,8 +74,7 @@ class PowerConfig:
                "PowerConfig.n_rotors", self.n_rotors, "an int in 1..16")
         _check(self.drag_mode in ("front_top", "projected"), "PowerConfig.drag_mode", self.drag_mode,
                "'front_top' or 'projected'")
-        _check(isinstance(self.electrical_efficiency, (int, float)) and not isinstance(self.electrical_efficiency, bool)
-               and 0 < self.electrical_efficiency <= 1,
+        _check(is_number(self.electrical_efficiency) and 0 < self.electrical_efficiency <= 1,
                "PowerConfig.electrical_efficiency", self.electrical_efficiency, "in (0, 1]")
         for n in ("include_profile", "include_turn_load"):
             _check(isinstance(getattr(self, n), bool), f"PowerConfig.{n}", getattr(self, n), "True or False")
@@ -193,14 +199,12 @@ class SimConfig:
         n = self.decision_dt_s / self.substep_dt_s
         _check(abs(n - round(n)) < 1e-6 and round(n) <= 1000, "SimConfig.substep_dt_s", self.substep_dt_s,
                f"a divisor of decision_dt_s ({self.decision_dt_s}) giving at most 1000 substeps")
-        _check(isinstance(self.resolution_margin, (int, float)) and not isinstance(self.resolution_margin, bool)
-               and 0 <= self.resolution_margin <= 10,
+        _check(is_number(self.resolution_margin) and 0 <= self.resolution_margin <= 10,
                "SimConfig.resolution_margin", self.resolution_margin, "in [0, 10]")
         v = self.max_offset_deg
         _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "SimConfig.max_offset_deg", v, "a positive int")
         v = self.offset_step_deg
-        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
-               "SimConfig.offset_step_deg", v, "a number > 0")
+        _check(is_finite_number(v) and v > 0, "SimConfig.offset_step_deg", v, "a number > 0")
         half = self.max_offset_deg / self.offset_step_deg
         _check(self.max_offset_deg <= 90 and abs(half - round(half)) < 1e-9, "SimConfig.max_offset_deg",
                self.max_offset_deg, "<= 90 and a multiple of offset_step_deg")
@@ -266,7 +270,7 @@ def _obs_bounds(value) -> tuple:
         if col not in OBS.names:
             raise ConfigError(f"{name}: {col!r} is not an observation column; columns: {list(OBS.names)}")
         ok = (isinstance(pair, (list, tuple)) and len(pair) == 2
-              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pair))
+              and all(is_finite_number(v) for v in pair))
         if not ok or not pair[0] < pair[1]:
             raise ConfigError(f"{name}[{col!r}]={pair!r} is invalid: must be [low, high], finite, low < high")
         if col in out:

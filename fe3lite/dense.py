@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from . import runtime, units
-from .config import ConfigError, PowerConfig
+from .config import ConfigError, PowerConfig, is_finite_number
 from .dense_layout import AC, ACF, DPARAMS, LOS_SLOTS, METRICS, OBS_BOUNDS, RESOLVERS, AF, AI, MI
 from .power import power_w
 from .scenarios import uniform
@@ -43,10 +43,6 @@ CELL_SLACK = 1.001            # cells a little wider than the reach: float32 rou
 def _check(cond, name, value, allowed):
     if not cond:
         raise ConfigError(f"{name}={value!r} is invalid: must be {allowed}")
-
-
-def _num(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _int(v):
@@ -86,12 +82,12 @@ class DenseConfig:
         for f in ("dt_s", "protected_radius_m", "protected_height_m", "lookahead_s", "speed_max_m_s",
                   "max_turn_rate_deg_s", "max_accel_m_s2", "arrival_radius_m"):
             v = getattr(self, f)
-            _check(_num(v) and v > 0, f"{n}.{f}", v, "a finite number > 0")
+            _check(is_finite_number(v) and v > 0, f"{n}.{f}", v, "a finite number > 0")
         _check(self.resolver in RESOLVERS, f"{n}.resolver", self.resolver, f"one of {RESOLVERS}")
-        _check(_num(self.mvp_margin) and self.mvp_margin >= 1.0, f"{n}.mvp_margin", self.mvp_margin,
+        _check(is_finite_number(self.mvp_margin) and self.mvp_margin >= 1.0, f"{n}.mvp_margin", self.mvp_margin,
                "a finite number >= 1 (a factor on the protected radius)")
-        _check(_num(self.speed_min_m_s) and 0 <= self.speed_min_m_s <= self.speed_max_m_s, f"{n}.speed_min_m_s",
-               self.speed_min_m_s, f"a finite number in [0, speed_max_m_s={self.speed_max_m_s}]")
+        _check(is_finite_number(self.speed_min_m_s) and 0 <= self.speed_min_m_s <= self.speed_max_m_s,
+               f"{n}.speed_min_m_s", self.speed_min_m_s, f"a finite number in [0, speed_max_m_s={self.speed_max_m_s}]")
         for f in ("policy_max_offset_deg", "policy_offset_step_deg"):
             v = getattr(self, f)
             _check(_int(v) and v > 0, f"{n}.{f}", v, "a positive int")
@@ -133,19 +129,19 @@ class TrafficConfig:
         n = type(self).__name__
         _check(_int(self.n_aircraft) and 1 <= self.n_aircraft <= MAX_AIRCRAFT, f"{n}.n_aircraft", self.n_aircraft,
                f"an int in 1..{MAX_AIRCRAFT}")
-        _check(_num(self.density_per_km2) and 0 < self.density_per_km2 <= MAX_DENSITY_PER_KM2,
+        _check(is_finite_number(self.density_per_km2) and 0 < self.density_per_km2 <= MAX_DENSITY_PER_KM2,
                f"{n}.density_per_km2", self.density_per_km2,
                f"a finite number in (0, {MAX_DENSITY_PER_KM2:g}] aircraft per km^2")
         for f in ("route_min_m", "route_max_m", "cruise_speed_m_s"):
             v = getattr(self, f)
-            _check(_num(v) and v > 0, f"{n}.{f}", v, "a finite number > 0")
+            _check(is_finite_number(v) and v > 0, f"{n}.{f}", v, "a finite number > 0")
         _check(self.route_max_m >= self.route_min_m, f"{n}.route_max_m", self.route_max_m,
                f">= route_min_m ({self.route_min_m})")
         _check(self.route_min_m < self.sector_side_m, f"{n}.route_min_m", self.route_min_m,
                f"< the sector side ({self.sector_side_m:.0f} m at {self.n_aircraft} aircraft and "
                f"{self.density_per_km2:g} per km^2)")
-        _check(_num(self.altitude_m), f"{n}.altitude_m", self.altitude_m, "a finite number")
-        _check(_num(self.mean_ground_time_s) and self.mean_ground_time_s >= 0, f"{n}.mean_ground_time_s",
+        _check(is_finite_number(self.altitude_m), f"{n}.altitude_m", self.altitude_m, "a finite number")
+        _check(is_finite_number(self.mean_ground_time_s) and self.mean_ground_time_s >= 0, f"{n}.mean_ground_time_s",
                self.mean_ground_time_s, "a finite number >= 0")
         _check(_int(self.seed) and 0 <= self.seed < 2 ** 31, f"{n}.seed", self.seed, "an int in [0, 2^31)")
 
@@ -190,7 +186,7 @@ def crossing_pairs(n_aircraft: int, *, spacing_m: float = 10_000.0, speed_m_s: f
            f"an even int in 2..{MAX_AIRCRAFT}")
     for name, v in (("spacing_m", spacing_m), ("speed_m_s", speed_m_s), ("lookahead_s", lookahead_s),
                     ("radius_m", radius_m)):
-        _check(_num(v) and v > 0, name, v, "a finite number > 0")
+        _check(is_finite_number(v) and v > 0, name, v, "a finite number > 0")
     _check(rows is None or (_int(rows) and rows >= 1), "rows", rows, "an int >= 1 or None")
     _check(_int(seed) and 0 <= seed < 2 ** 63, "seed", seed, "an int >= 0")
     n_pairs = n_aircraft // 2

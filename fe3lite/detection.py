@@ -6,14 +6,11 @@ import torch
 
 from . import _kernels as K
 from . import runtime
+from .config import is_finite_number, is_number
 from .sim import check_tensor
 from .units import NMAC_HEIGHT_M
 
 OUTPUTS = ("t_cpa", "d_cpa", "t_in", "t_out", "in_conflict")
-
-
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_s,
@@ -46,9 +43,9 @@ def detect(own_pos, own_vel, intruder_pos, intruder_vel, *, radius_m, lookahead_
         check_tensor(name, t, dtype=torch.float32, shape=(b,), device=dev)
         vert[name] = t
     for name, v in (("radius_m", radius_m), ("lookahead_s", lookahead_s), ("vertical_m", vertical_m)):
-        if not _number(v) or not math.isfinite(v) or v <= 0:
+        if not is_finite_number(v) or v <= 0:
             raise ValueError(f"{name}={v!r} is invalid: must be a finite number > 0")
-    if not _number(broadcast_range_m) or not broadcast_range_m > 0:
+    if not is_number(broadcast_range_m) or not broadcast_range_m > 0:
         raise ValueError(f"broadcast_range_m={broadcast_range_m!r} is invalid: must be > 0 (inf allowed)")
     for name, t in (("own_pos", own_pos), ("own_vel", own_vel), ("intruder_pos", intruder_pos),
                     ("intruder_vel", intruder_vel), *vert.items()) if check else ():

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import atomic, units
+from .config import is_finite_number, is_number
 from .layout import MAX_INTRUDERS, SCENARIO, n_intruders_of, scenario_layout
 
 FORMAT = "fe3lite.scenarios"
@@ -57,7 +58,7 @@ def uniform(seed: int, index, draw: int) -> np.ndarray:
 # ------------------------------------------------------------------ generator -------
 def _range(name, value, lo, hi):
     if (not isinstance(value, (list, tuple)) or len(value) != 2
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+            or not all(is_finite_number(v) for v in value)):
         raise ScenarioError(f"params.{name}={value!r} is invalid: must be a pair [low, high] of finite numbers")
     a, b = float(value[0]), float(value[1])
     if not (lo <= a <= b <= hi):
@@ -114,8 +115,7 @@ class PaperParams(_Params):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 100.0 <= v <= 50000.0):
                 raise ScenarioError(f"params.{k}={v!r} is invalid: must be in [100, 50000] m")
-        if not (isinstance(self.cruise_alt_m, (int, float)) and not isinstance(self.cruise_alt_m, bool)
-                and 0.0 <= self.cruise_alt_m <= 5000.0):
+        if not (is_number(self.cruise_alt_m) and 0.0 <= self.cruise_alt_m <= 5000.0):
             raise ScenarioError(f"params.cruise_alt_m={self.cruise_alt_m!r} is invalid: must be in [0, 5000] m")
         if self.wind_speed_m_s[1] >= 0.9 * min(self.own_speed_m_s[0], self.intruder_speed_m_s[0]):
             raise ScenarioError(f"params.wind_speed_m_s={list(self.wind_speed_m_s)} is invalid: the wind must stay "

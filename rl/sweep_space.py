@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fe3lite.config import ConfigError
+from fe3lite.config import ConfigError, is_finite_number
 
 from .config import MAX_SCENARIOS, PRESETS, SEED_LIMIT, TrainConfig, apply_overrides, preset
 
@@ -332,8 +332,7 @@ def _param(key, spec, base: TrainConfig, design: str, bad) -> Param:
         if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
             bad(f"{where}.{kind}", f"{values!r} repeats a value")
         return Param(key, kind, tuple(_freeze(v) for v in values))
-    if len(values) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                                   for v in values):
+    if len(values) != 2 or not all(is_finite_number(v) for v in values):
         bad(f"{where}.{kind}", f"{values!r} is invalid: must be [low, high], two finite numbers")
     lo, hi = float(values[0]), float(values[1])
     if not lo < hi:

@@ -27,7 +27,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 import fe3lite
 from fe3lite import metrics, rollout
-from fe3lite.config import ConfigError
+from fe3lite.config import ConfigError, is_finite_number
 from fe3lite.layout import Phase, S
 from fe3lite.atomic import json_safe, write_json, write_text
 
@@ -308,7 +308,7 @@ class Trainer:
                 flat[k] = v
         hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in flat.items()}
         res = {f"final/{k}": float(v) for k, v in final.items()
-               if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+               if is_finite_number(v)}
         self.tb.add_hparams(hp, res, run_name="hparams")
 
     def finish(self):

@@ -118,7 +118,7 @@ def test_rgb_array_frames_draw_every_intruder_and_mark_the_primary():
             assert not _blue_near(env, frame, x, y, radius_px=2, rgb=_rgb(other)), (k, j, primary)
             checked += 1
     assert checked >= 6                                     # the primary and the others, over several frames
-    assert f"of 3)" in env._renderer.ax.get_title()
+    assert "of 3)" in env._renderer.ax.get_title()
     with pytest.raises(ValueError, match=r"intruders: expected \(3, \d+\) rows"):
         env._renderer.record(env.sim.state[0].numpy(), intruders=np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"primary=5 is invalid: must be an intruder index in 0\.\.2"):
