@@ -58,8 +58,8 @@ def staggered_start(sim, src, actions, stagger):
         sim.step(actions[j % len(actions)])
 
 
-def bench_kernels(batch, steps, repeats, stagger, seed, backend):
-    sim = fe3lite.Simulator(batch)
+def bench_kernels(batch, steps, repeats, stagger, seed, backend, cfg=None):
+    sim = fe3lite.Simulator(batch, cfg)
     src = fe3lite.generate("paper", batch, seed=seed).tensor(sim.device)
     g = torch.Generator(device=sim.device).manual_seed(seed)
     actions = [torch.randint(0, sim.n_actions, (batch,), generator=g, device=sim.device) for _ in range(16)]
@@ -195,6 +195,9 @@ def main():
     ap.add_argument("--intruders", default="1,4,16",
                     help="comma-separated K for the multi-intruder simulator (K=1 runs its kernels on pairwise work)")
     ap.add_argument("--intruder-batch", type=int, default=65536, help="batch size of the multi-intruder runs")
+    ap.add_argument("--substep-dt", type=float, default=fe3lite.SimConfig().substep_dt_s,
+                    help="substep of the pairwise runs, s (a divisor of the 1 s decision step; 1.0: one substep, "
+                         "to separate the per-decision work from the substeps)")
     ap.add_argument("--launches", type=int, default=500,
                     help="timed launches at B = 1 per launch path (the median is quoted)")
     ap.add_argument("--arch", default="auto", choices=("auto", "cpu", "cuda"))
@@ -213,11 +216,11 @@ def main():
     if not sizes or min(sizes) < 1 or args.repeats < 1 or args.steps < 1 or args.twin_steps < 1 or args.stagger < 1:
         ap.error("--sizes must list positive ints; --repeats, --steps and --twin-steps, --stagger must be >= 1")
     rt = fe3lite.runtime.init(args.arch)
-    cfg = fe3lite.SimConfig()
+    cfg = fe3lite.SimConfig(substep_dt_s=args.substep_dt)
 
     twin = bench_twin(args.twin_rows, args.twin_steps, args.stagger, args.seed)
     launch = bench_launch(args.launches, args.seed)
-    results = [bench_kernels(b, args.steps, args.repeats, args.stagger, args.seed, rt.backend) for b in sizes]
+    results = [bench_kernels(b, args.steps, args.repeats, args.stagger, args.seed, rt.backend, cfg) for b in sizes]
     for r in results:
         r["ratio_vs_twin"] = r["decisions_per_s_median"] / twin["decisions_per_s"]
         r["cpu_ratio_vs_twin"] = twin["cpu_ns_per_decision"] / r["cpu_ns_per_decision_median"]

@@ -17,9 +17,10 @@ COMMANDS = {
     "tracks": ("experiments/log_tracks.py", "write trajectory logs of a policy, or stream one scenario live"),
     "view": ("viewer.__main__:main", "serve a trajectory log (MCAP) in the browser; --png/--list"),
     "serve": ("fe3lite.serve:main", "the simulator process of the process-separated mode (FIFOs + shared memory)"),
-    "bench": (None, "benchmarks: fe3lite bench sim|train|cli|ipc|log [ARGS]"),
+    "bench": (None, "benchmarks: fe3lite bench sim|train|gym|cli|ipc|log [ARGS]"),
 }
 BENCHMARKS = {"sim": "experiments/bench_sim.py", "train": "experiments/bench_train.py",
+              "gym": "experiments/bench_gym.py",
               "cli": "experiments/bench_cli.py", "ipc": "experiments/bench_ipc.py", "log": "experiments/bench_log.py"}
 
 

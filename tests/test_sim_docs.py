@@ -44,12 +44,14 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     stack = {"taichi": "1.7.4", "stub": "yes"}
     monkeypatch.setattr(script.fe3lite.runtime, "versions", lambda: stack)
     monkeypatch.setattr("sys.argv", ["bench_sim.py", "--sizes", "8,16", "--repeats", "2", "--steps", "2",
+                                     "--substep-dt", "0.5",
                                      "--stagger", "3", "--twin-rows", "2", "--twin-steps", "2",
                                      "--intruders", "1,3", "--intruder-batch", "16", "--launches", "5"])
     script.main()
     lines = capsys.readouterr().out.strip().splitlines()
     record = json.loads(lines[-1])
     assert record["backend"] == "cpu" and record["versions"] == stack and record["machine"]["cores"] >= 1
+    assert record["settings"]["n_substeps"] == 2
     assert [r["batch"] for r in record["results"]] == [8, 16]
     for r in record["results"]:
         assert r["decisions_per_s_median"] > 0 and len(r["decisions_per_s"]) == 2
@@ -60,6 +62,22 @@ def test_benchmark_script_smoke(monkeypatch, capsys):
     launch = record["launch"]
     assert launch["calls"] == 5 and launch["us_per_launch_median"] > 0 and launch["taichi_us_per_launch_median"] > 0
     assert any(line.startswith("kernel launch at B = 1") for line in lines)
+
+
+def test_gym_benchmark_script_smoke(monkeypatch, capsys):
+    import json
+
+    script = _load_script("bench_gym")
+    monkeypatch.setattr(script.fe3lite.runtime, "versions", lambda: {"stub": "yes"})
+    script.main(["--steps", "8", "--vector", "3"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    record = json.loads(lines[-1])
+    assert [(r["env"], r["batch"], r["steps"]) for r in record["results"]] == [
+        ("Fe3liteGymEnv", 1, 8), ("Fe3liteVectorEnv(3)", 3, 2)]
+    for r in record["results"]:
+        assert r["ms_per_step_median"] > 0 and r["sim_ms_per_step_median"] > 0
+        assert r["ratio_env_over_sim"] == r["ms_per_step_median"] / r["sim_ms_per_step_median"]
+    assert any(line.startswith("| Fe3liteVectorEnv(3)") for line in lines)
 
 
 # ------------------------------------------------------------------ docs/spec.md ------
