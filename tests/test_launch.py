@@ -5,6 +5,10 @@ new action and mask tensors every step, scalar arguments, two simulators of diff
 sizes sharing the kernels, and a tensor of another dtype (which Taichi's path must then check).
 """
 
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -131,18 +135,19 @@ def test_dense_bound_launches_keep_template_instantiations_apart(plain, resolver
     assert len(bound[-1][3]) > 0 or int(bound[-1][2].sum()) > 0
 
 
+def python_without_policy(code, policy=None):
+    """stdout of ``python -c code`` in the repository, with OMP_WAIT_POLICY unset (or ``policy``)."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if policy is not None:
+        env["OMP_WAIT_POLICY"] = policy
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                          timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))).stdout
+
+
 @pytest.mark.parametrize("given,expected", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
 def test_importing_fe3lite_makes_openmp_wait_passively_unless_told_otherwise(given, expected):
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    if given is not None:
-        env["OMP_WAIT_POLICY"] = given
-    out = subprocess.run([sys.executable, "-c", "import os, fe3lite; print(os.environ['OMP_WAIT_POLICY'])"],
-                         env=env, capture_output=True, text=True, check=True, timeout=120)
-    assert out.stdout.split()[-1] == expected
+    out = python_without_policy("import os, fe3lite; print(os.environ['OMP_WAIT_POLICY'])", given)
+    assert out.split()[-1] == expected
 
 
 def test_a_bound_launch_keeps_no_simulator_alive():
@@ -161,11 +166,6 @@ def test_a_bound_launch_keeps_no_simulator_alive():
 
 
 def test_importing_the_rl_package_sets_the_policy_before_torch_loads():
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     # an import hook prints the policy at the moment torch starts loading
     code = """
 import importlib.abc, os, sys
@@ -178,6 +178,4 @@ class AtTorch(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, AtTorch())
 import rl.gym_env
 """
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
-                         timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    assert "policy-at-torch PASSIVE" in out.stdout
+    assert "policy-at-torch PASSIVE" in python_without_policy(code)
