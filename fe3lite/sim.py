@@ -108,9 +108,9 @@ class Simulator:
                               "area, density or speed too large or too small for float32)")
         rc = cfg.reward
         energy = float(power.max()) * cfg.sim_time_limit_s / rc.energy_unit_j
+        # progress over 1,000 km: beyond any route of a scenario table (|coordinates| <= 100 km)
         terms = {"energy": energy * max(abs(rc.w_energy), abs(rc.w_energy_to_go), abs(rc.w_extra_energy)),
-                 "progress": abs(rc.w_progress) * 1e6 / rc.distance_unit_m,   # 1,000 km: beyond any route
-                 # of a scenario table (|coordinates| <= 100 km)
+                 "progress": abs(rc.w_progress) * 1e6 / rc.distance_unit_m,
                  "terminal": abs(rc.terminal_base) + abs(rc.w_late) + abs(rc.w_nmac)}
         for name, v in terms.items():
             if not v <= 1e30:
